@@ -10,10 +10,13 @@ State machine
   trajectories start at the present pose, KVS and the hold law at the present winch positions) and runs
   it; ``pause``/``resume`` freeze and release the trajectory clock; ``stop`` returns to hold.
 - Any doubt ends in HOLD with a cause (stale or invalid pose/velocity/winch state, a dead service, an
-  e-stop, a failing law, an infeasible or non-finite goal, too large a tracking error): the winch goals
+  e-stop, a failing law, an infeasible or non-finite goal, too large a tracking error, a cable whose tension
+  estimated from its elongation is beyond the bound or that is slack, ``[control.limits]``): the winch goals
   freeze where they were last sent (the winches hold the robot there) and the service disarms. Leaving hold needs an explicit ``arm``.
 - Winch goals never move faster than the winch speed limit (``stack.safety.limit_goal_step``), so a mode
-  change cannot make the robot jump.
+  change cannot make the robot jump. Set-points obey ``[control.limits]``: a trajectory beyond the
+  velocity or acceleration limits is refused before motion starts; the teleoperation velocity is clipped
+  and reaches its command (and zero, when the stick is released) at the acceleration limit.
 
 Timing: ticks on absolute deadlines at ``[control].rate_hz`` (``stack.clock.Rate``), or with
 ``[services.control].event_mode`` once per new pose (at the camera rate).
@@ -25,6 +28,7 @@ import math
 import sys
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -64,6 +68,9 @@ class Controller:
         self.paused_at: float | None = None
         self.traj = None                  # the running trajectory (Square), for the status
         self.events: list[str] = []       # transitions, for the log and the status
+        self.tension_watch = safety.TensionWatch(robot, self.limits)
+        self.teleop_v: np.ndarray | None = None   # the ramped teleoperation velocity set-point
+        self.setpoint_limited = 0         # teleoperation commands clipped or ramped
 
     # ------------------------------------------------------------------ transitions
     def _log(self, text: str) -> None:
@@ -128,6 +135,11 @@ class Controller:
             reason = safety.workspace_cause(self.robot, sq.sample(float(tt))[0])
             if reason:
                 raise ValueError(f"square leaves the workspace: {reason}")
+        ts = np.linspace(0.0, sq.start_s + sq.duration, 2000)
+        Xs, Xds, Xdds = sq.sample_many(ts)
+        reason = safety.trajectory_cause(zip(ts, Xs, Xds, Xdds), self.limits)
+        if reason:
+            raise ValueError(f"square beyond the set-point limits: {reason}")
         return sq
 
     def _build(self, mode, X, l2, args):
@@ -147,6 +159,7 @@ class Controller:
                 return KVS.from_config(r, sq)
             return IKC(r, sq, duration=sq.start_s + sq.duration + 1.0)
         if mode == "teleop":
+            self.teleop_v = None
             X0 = X if X is not None else (r.elastostatic_pose(l2) if l2 is not None else r.home_pose)
             t = r.config["control"].get("teleop") or {}
             return Teleop(r, X0, max_velocity=t.get("max_velocity", 0.05), turbo=t.get("turbo", 1.0))
@@ -192,6 +205,15 @@ class Controller:
             cause = "pose invalid (camera lost the target)"
         if cause:
             self.hold(cause, present_l2)
+        # tensions from the cables' elongation: a fresh, valid pose and the winch positions
+        pose_age = ages.get("pose")
+        X_est = m.X if (valid_pose and pose_age is not None and pose_age <= self.limits.max_age_s["pose"]) else None
+        if self.law is not None and not cause:
+            cause = self.tension_watch.update(X_est, present_l2)
+            if cause:
+                self.hold(cause, present_l2)
+        elif X_est is not None and present_l2 is not None and self.limits.tension_estimate:
+            self.tension_watch.last = safety.estimated_tensions(self.robot, X_est, present_l2)   # status only
         if self.law is None:
             if self.held_goal is None and present_l2 is not None:
                 self.held_goal = np.array(present_l2, float)
@@ -200,6 +222,13 @@ class Controller:
                 self.last_goal = np.array(goal, float)    # the next law's goals ramp from here
             return (None if goal is None else goal.copy()), "hold"
         t = (self.paused_at if self.paused_at is not None else now) - self.t0
+        if self.mode == "teleop":            # the operator's velocity reaches its set-point at the limits
+            v_cmd = m.teleop if m.teleop is not None else np.zeros(self.robot.dof)
+            v_prev = self.teleop_v if self.teleop_v is not None else np.zeros(self.robot.dof)
+            v, limited = safety.ramp_velocity(v_prev, v_cmd, self.limits, min(max(dt, 0.0), 0.05))
+            self.teleop_v = v
+            self.setpoint_limited += int(limited)
+            m = replace(m, teleop=v)
         try:
             cmd = self.law.step(t, m)
         except (NonFiniteInput, ValueError, InfeasibleWrench) as e:
@@ -322,8 +351,9 @@ def run(ctx: ServiceContext) -> None:
             if t_start - last_status >= 0.05:
                 last_status = t_start
                 status_pub.put(mode=ctl.mode, armed=ctl.armed, hold_cause=ctl.hold_cause, tensions=ctl.last_tau,
-                               clamps=ctl.clamps, overruns=rate.overruns, period_s=period, step_s=step_s,
-                               lateness_s=info_late, counters=dict(ctx.counters), stamp_ns=now_w,
+                               tensions_est=ctl.tension_watch.last, clamps=ctl.clamps, overruns=rate.overruns,
+                               period_s=period, step_s=step_s, lateness_s=info_late,
+                               counters={**ctx.counters, "setpoint_limited": ctl.setpoint_limited}, stamp_ns=now_w,
                                **ctl.trajectory_status(t_start, now_w))
             ctx.state = "holding" if ctl.law is None else "running"
             ctx.watchdog()

@@ -292,6 +292,24 @@ ROBOT_SCHEMA: dict = {
         "max_pose_age_ms": _positive("pose older than this -> hold"),
         "max_velocity_age_ms": _positive("velocity older than this -> hold"),
         "max_winch_age_ms": _positive("winch state older than this -> hold"),
+        "limits": {
+            "__optional__": True,
+            "max_velocity": Field("array", "set-point velocity limit per DOF (m/s, rad/s): trajectories "
+                                  "beyond it are refused, teleoperation is clipped", shape=("dof",), required=False,
+                                  min=0.0, min_exclusive=True),
+            "max_acceleration": Field("array", "set-point acceleration limit per DOF (m/s^2, rad/s^2)",
+                                      shape=("dof",), required=False, min=0.0, min_exclusive=True),
+            "max_pose_error_m": Field("float", "tracking error beyond which the law is not trusted -> hold",
+                                      required=False, default=0.05, min=0.0, min_exclusive=True),
+            "tension_estimate": Field("bool", "check the tensions estimated from the cables' elongation "
+                                      "(elastic cables only)", required=False, default=True),
+            "max_estimated_tension_N": Field("float", "estimated tension beyond this -> hold", required=False,
+                                             min=0.0, min_exclusive=True),
+            "max_slack_m": Field("float", "a cable slack by more than this -> hold", required=False,
+                                 min=0.0, min_exclusive=True),
+            "tension_ticks": Field("int", "consecutive ticks beyond a tension bound before holding",
+                                   required=False, default=3, min=1, max=100),
+        },
         "dvs": {
             "__optional__": True,
             "Kpx": _gains("K_px of eq. (42)"),

@@ -225,6 +225,8 @@ CONTROL_STATUS = Schema("ControlStatus", 1, (
     F("armed", "bool"),
     F("hold_cause", "str", max_len=200, doc="why control holds, '' when it does not"),
     F("tensions", "array", "n", unit="N", doc="commanded cable tensions"),
+    F("tensions_est", "array", "n", required=False, unit="N",
+      doc="tensions estimated from the cables' elongation (measured pose, winch encoders); < 0: slack"),
     F("clamps", "int", bounds=(0, 2**63 - 1), doc="commands clamped since start"),
     F("overruns", "int", bounds=(0, 2**63 - 1), doc="loop deadlines missed since start"),
     F("period_s", "float", bounds=(0.0, 10.0), unit="s", doc="nominal loop period"),

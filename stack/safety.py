@@ -15,26 +15,46 @@ import numpy as np
 from .errors import InfeasibleWrench
 
 __all__ = ["Limits", "freshness_cause", "limit_goal_step", "goal_cause", "pose_error_cause",
-           "workspace_cause"]
+           "workspace_cause", "trajectory_cause", "ramp_velocity", "estimated_tensions", "tension_estimate_cause",
+           "TensionWatch"]
 
 
 @dataclass(frozen=True)
 class Limits:
-    """Limits from the config (SI units)."""
+    """Limits from the config (SI units): ``[control]`` ages and ``[control.limits]``.
+
+    Set-points are the pose references the laws follow (trajectories, the teleoperation reference);
+    winch goals are limited separately, per cable, by the winch speed.
+    """
 
     max_age_s: dict                 # input name -> maximum age (s)
     max_cable_speed_mps: float      # winch goal rate limit
     tau_min: float
     tau_max: float
     max_pose_error: float = math.inf   # position error beyond which the law is not trusted (m)
+    max_velocity: tuple = ()        # set-point velocity per DOF (m/s, rad/s); () = no limit
+    max_acceleration: tuple = ()    # set-point acceleration per DOF (m/s^2, rad/s^2); () = no limit
+    tension_estimate: bool = False  # check the tensions estimated from the cables' elongation
+    max_estimated_tension: float = math.inf   # N
+    max_slack_m: float = math.inf   # a cable shorter than its free length by more than this is slack (m)
+    tension_ticks: int = 3          # consecutive ticks beyond a tension bound before holding
 
     @classmethod
     def from_robot(cls, robot, speed_fraction: float = 1.0):
         c = robot.config["control"]
+        lim = {k: v for k, v in (c.get("limits") or {}).items() if v is not None}
+        elastic = bool((robot.config.get("cables") or {}).get("elastic", False))
         return cls(max_age_s={"pose": c["max_pose_age_ms"] * 1e-3, "velocity": c["max_velocity_age_ms"] * 1e-3,
                               "winch": c["max_winch_age_ms"] * 1e-3},
                    max_cable_speed_mps=speed_fraction * robot.winch.max_cable_speed_mps,
-                   tau_min=robot.tau_min, tau_max=robot.tau_max, max_pose_error=0.05)
+                   tau_min=robot.tau_min, tau_max=robot.tau_max,
+                   max_pose_error=float(lim.get("max_pose_error_m", 0.05)),
+                   max_velocity=tuple(float(v) for v in lim.get("max_velocity", ())),
+                   max_acceleration=tuple(float(v) for v in lim.get("max_acceleration", ())),
+                   tension_estimate=elastic and bool(lim.get("tension_estimate", True)),
+                   max_estimated_tension=float(lim.get("max_estimated_tension_N", 1.25 * robot.tau_max)),
+                   max_slack_m=float(lim.get("max_slack_m", 0.01)),
+                   tension_ticks=int(lim.get("tension_ticks", 3)))
 
 
 def freshness_cause(ages: dict, limits: Limits, required) -> str | None:
@@ -88,3 +108,85 @@ def workspace_cause(robot, X) -> str | None:
     except InfeasibleWrench as e:
         return f"outside the static-feasible workspace (distance {e.distance:.3g})"
     return None
+
+
+def trajectory_cause(samples, limits: Limits) -> str | None:
+    """A planned set-point trajectory beyond the velocity or acceleration limits (checked before motion).
+
+    ``samples`` yields ``(t, X, Xdot, Xddot)``; the first sample beyond a velocity limit is named, else the
+    first beyond an acceleration limit.
+    """
+    samples = list(samples)
+    for what, k, lims in (("velocity", 2, limits.max_velocity), ("acceleration", 3, limits.max_acceleration)):
+        if not lims:
+            continue
+        for smp in samples:
+            for i, (v, lim) in enumerate(zip(np.asarray(smp[k], float), lims)):
+                if not math.isfinite(v) or abs(v) > lim:
+                    return f"set-point {what} {abs(v):.3g} > limit {lim:g} on axis {i} at t = {smp[0]:.2f} s"
+    return None
+
+
+def ramp_velocity(v_prev, v_cmd, limits: Limits, dt: float):
+    """A velocity set-point (teleoperation) clipped to the velocity limits and reached at most at the
+    acceleration limits: returns (velocity, limited). A stop is ramped down the same way."""
+    v = np.asarray(v_cmd, float).copy()
+    limited = False
+    if limits.max_velocity:
+        vm = np.asarray(limits.max_velocity, float)
+        c = np.clip(v, -vm, vm)
+        limited = bool(np.any(c != v))
+        v = c
+    if limits.max_acceleration and v_prev is not None:
+        step = np.asarray(limits.max_acceleration, float) * max(dt, 0.0)
+        p = np.asarray(v_prev, float)
+        c = p + np.clip(v - p, -step, step)
+        limited = limited or bool(np.any(np.abs(c - v) > 1e-12))
+        v = c
+    return v, limited
+
+
+def estimated_tensions(robot, X, l2) -> np.ndarray:
+    """Tensions from the cables' elongation (begey2019 eq. 1 and 14, signed): ``k_s / l2 (l1(X) - l2)``
+    with the measured pose X (camera) and the free lengths l2 (winch encoders). A negative value is a
+    slack cable (``l1 < l2``), by ``-tau l2 / k_s`` metres."""
+    l2 = np.asarray(l2, float)
+    return robot.k_s / l2 * (robot.cable_lengths(X) - l2)
+
+
+def tension_estimate_cause(tau_est, l2, robot, limits: Limits) -> str | None:
+    """A cable whose estimated tension is beyond the bound or that is slack by more than the margin."""
+    tau_est = np.asarray(tau_est, float)
+    if not np.all(np.isfinite(tau_est)):
+        return "non-finite tension estimate"
+    i = int(np.argmax(tau_est))
+    if tau_est[i] > limits.max_estimated_tension:
+        return (f"cable {i} tension estimated from its elongation {tau_est[i]:.0f} N > "
+                f"{limits.max_estimated_tension:.0f} N")
+    slack = -tau_est * np.asarray(l2, float) / robot.k_s
+    j = int(np.argmax(slack))
+    if slack[j] > limits.max_slack_m:
+        return f"cable {j} slack by {1e3 * slack[j]:.0f} mm (estimated from its elongation)"
+    return None
+
+
+class TensionWatch:
+    """:func:`tension_estimate_cause` over consecutive ticks: one noisy pose must not hold the robot,
+    ``limits.tension_ticks`` in a row do. ``update`` returns the cause once it is confirmed."""
+
+    def __init__(self, robot, limits: Limits):
+        self.robot, self.limits = robot, limits
+        self.count = 0
+        self.last = np.zeros(robot.n_cables)
+
+    def reset(self) -> None:
+        self.count = 0
+
+    def update(self, X, l2) -> str | None:
+        if not self.limits.tension_estimate or X is None or l2 is None:
+            self.count = 0
+            return None
+        self.last = estimated_tensions(self.robot, X, l2)
+        cause = tension_estimate_cause(self.last, l2, self.robot, self.limits)
+        self.count = self.count + 1 if cause else 0
+        return cause if self.count >= self.limits.tension_ticks else None

@@ -122,3 +122,83 @@ def test_pause_resume_and_stop_commands(setup):
     assert np.linalg.norm(ref(3.5) - r1) > 1e-3              # and moves on
     _apply_command(ctx, ctl, cmd("stop"), 4.0, X, l2)
     assert ctl.mode == "hold" and not ctl.armed and "operator" in ctl.hold_cause
+
+
+def test_set_point_limits_refuse_a_fast_square_and_pass_the_papers(setup):
+    r, ctl, X, l2 = setup
+    ctl.arm()
+    assert ctl.start("dvs", 0.0, X, l2) is None              # the paper's 0.11 m/s square is within
+    ctl.hold("operator")
+    ctl.arm()
+    reason = ctl.start("ikc", 0.0, X, l2, args={"side_m": 0.1, "speed_mps": 0.3})
+    assert reason and "set-point velocity" in reason and "axis 0" in reason   # peak 1.875 x 0.3 m/s
+    assert ctl.law is None
+    reason = ctl.start("ikc", 0.0, X, l2, args={"side_m": 0.02, "speed_mps": 0.1})
+    assert reason and "set-point acceleration" in reason      # 5.77 x 0.02 / 0.2^2 = 2.9 m/s^2
+
+
+def test_teleop_velocity_ramps_at_the_acceleration_limit(setup):
+    r, ctl, X, l2 = setup
+    amax = ctl.limits.max_acceleration[0]
+    ctl.arm()
+    assert ctl.start("teleop", 0.0, X, l2) is None
+    full = np.array([0.1, 0.0, 0.0])
+    refs, vs = [], []
+    for k in range(30):
+        m = Measurements(X=X, Xdot=np.zeros(3), l2=l2, teleop=full if k < 20 else None)
+        ctl.tick(0.01 * k, 0.01, m, fresh(), l2)
+        vs.append(ctl.teleop_v[0])
+        refs.append(ctl.law.X_ref[0])
+    dv = np.abs(np.diff([0.0] + vs))
+    assert dv.max() <= amax * 0.01 + 1e-12                   # the stick's step becomes a ramp
+    assert vs[19] == pytest.approx(0.1)                      # the command is reached
+    assert vs[-1] == pytest.approx(0.0) and refs[-1] > refs[19]   # released: ramps down, no stop jump
+    assert ctl.setpoint_limited >= 18
+
+
+def test_tension_estimate_holds_on_overload_and_slack_but_not_on_one_bad_frame(setup):
+    r, ctl, X, l2 = setup
+    lim = ctl.limits
+    tau = safety.estimated_tensions(r, X, l2)
+    np.testing.assert_allclose(tau, r.static_tensions(X), rtol=1e-9)   # eq. (14) inverted
+    assert safety.tension_estimate_cause(tau, l2, r, lim) is None
+    ctl.arm()
+    ctl.start("ikc", 0.0, X, l2)
+    m = Measurements(X=X, Xdot=np.zeros(3), l2=l2)
+    over = l2.copy()
+    ks = np.broadcast_to(r.k_s, (3,))
+    over[1] = r.cable_lengths(X)[1] / (1 + 1.1 * lim.max_estimated_tension / ks[1])   # cable 1 overloaded
+    ctl.tick(0.00, 0.01, m, fresh(), over)                  # one bad tick: still running
+    ctl.tick(0.01, 0.01, m, fresh(), l2)
+    assert ctl.law is not None
+    for k in range(lim.tension_ticks):
+        ctl.tick(0.02 + 0.01 * k, 0.01, m, fresh(), over)
+    assert ctl.mode == "hold" and "cable 1 tension estimated" in ctl.hold_cause
+    ctl.arm()
+    ctl.start("ikc", 0.1, X, l2)
+    slack = l2.copy()
+    slack[2] = r.cable_lengths(X)[2] + 2 * lim.max_slack_m
+    for k in range(lim.tension_ticks):
+        ctl.tick(0.2 + 0.01 * k, 0.01, m, fresh(), slack)
+    assert ctl.mode == "hold" and "cable 2 slack by 20 mm" in ctl.hold_cause
+    assert ctl.tension_watch.last[2] < 0
+
+
+def test_tension_estimate_is_off_for_inelastic_cables(acrobot):
+    lim = safety.Limits.from_robot(acrobot)
+    assert not lim.tension_estimate and lim.max_velocity and len(lim.max_acceleration) == 6
+    w = safety.TensionWatch(acrobot, lim)
+    assert w.update(acrobot.home_pose, acrobot.cable_lengths(acrobot.home_pose) * 2) is None
+
+
+def test_ramp_and_trajectory_checks_alone():
+    lim = safety.Limits({}, 0.1, 1.0, 60.0, max_velocity=(0.2, 1.0), max_acceleration=(1.0, 1.0))
+    v, limited = safety.ramp_velocity([0.0, 0.0], [0.5, 0.005], lim, 0.01)
+    np.testing.assert_allclose(v, [0.01, 0.005])
+    assert limited
+    v, limited = safety.ramp_velocity(None, [0.5, -3.0], lim, 0.01)
+    np.testing.assert_allclose(v, [0.2, -1.0])               # clipped, no previous velocity to ramp from
+    ok = [(0.0, None, [0.1, 0.0], [0.5, 0.0])]
+    assert safety.trajectory_cause(ok, lim) is None
+    assert "velocity nan" in safety.trajectory_cause([(1.0, None, [math.nan, 0.0], [0.0, 0.0])], lim)
+    assert "acceleration 2 > limit 1 on axis 1" in safety.trajectory_cause([(2.0, None, [0.0, 0.0], [0.0, 2.0])], lim)
