@@ -20,6 +20,7 @@ so a service never hangs at exit. Exit status: 0 on a clean stop, 2 on a config 
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import signal
@@ -249,6 +250,9 @@ def service_main(name: str, run: Callable[[ServiceContext], None], argv=None,
             token = session.liveliness().declare_token(messages.alive(robot.name, name))
             try:
                 ctx.start_background()
+                # everything imported and built so far lives as long as the process: out of the collector's
+                # reach, it costs the loops no gc pauses and the exit no final collection (0.2-0.8 s each)
+                gc.freeze()
                 run(ctx)
                 return 0
             except ConfigError as e:

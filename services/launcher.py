@@ -2,10 +2,10 @@
 
 The launcher starts the router and the services (and the simulator with ``--sim``) as separate programs
 (``python -m services.<name>``: no fork after a session is open), prefixes and streams their logs, waits
-for each one's liveliness token, reports a service that dies, and on Ctrl-C/SIGTERM stops them in reverse
-order (control first, so it holds; the winch service last but one, so its exit policy - hold or torque
-off - applies with the robot at rest; the simulator last) within a bounded time, killing what does not
-stop.
+for each one's liveliness token, reports a service that dies, and on Ctrl-C/SIGTERM stops them in
+dependency order (control first, so it holds; the winch service once control is gone, so its exit policy -
+hold or torque off - applies with the robot at rest; the simulator once nothing uses its devices) within
+``stop_timeout_s`` (4.5 s), killing what does not stop and removing the shared memory it had mapped.
 """
 
 from __future__ import annotations
@@ -30,6 +30,16 @@ ORDER_SIM = ("sim", "router", "winch", "imu", "camera", "control")
 ORDER_HW = ("router", "winch", "imu", "camera", "control")
 
 
+def _shm_segments(pid: int) -> set[str]:
+    """POSIX shared-memory files a process has mapped (from /proc/<pid>/maps)."""
+    try:
+        with open(f"/proc/{pid}/maps") as f:
+            return {ln.split(None, 5)[5].strip() for ln in f
+                    if "/dev/shm/" in ln and len(ln.split(None, 5)) == 6} - {""}
+    except OSError:
+        return set()
+
+
 def _die_with_parent() -> None:
     try:
         import ctypes
@@ -42,7 +52,7 @@ class Stack:
     """A set of service processes for one robot config."""
 
     def __init__(self, config: str, sim: bool = False, services=None, extra_args=None, log=print,
-                 env=None, stop_timeout_s: float = 10.0):
+                 env=None, stop_timeout_s: float = 4.5):
         from stack import robot as robot_mod
         self.config = str(config)
         self.robot = robot_mod.load(config)
@@ -98,38 +108,51 @@ class Stack:
         """Services that exited, with their exit codes."""
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
 
-    STOP_STAGES = (("control", "teleop", "camera", "imu"), ("winch",), ("sim", "router"))
-    """Shutdown order: control (the winch service then holds its last goals) with the sensors, then the
-    winches (their exit policy applies with the robot at rest), the simulator and the router last. Each
-    stage stops in parallel."""
+    STOP_AFTER = {"winch": ("control", "teleop"), "sim": ("winch", "camera", "imu"), "router": ("winch",)}
+    """Shutdown order: a service gets its SIGTERM once the services it waits for have exited (or their share
+    of the budget is spent). Control (and teleop) stop first, with the sensors: the winch service then holds
+    the last goals and its exit policy applies with the robot at rest; the simulator goes once the
+    services on its devices are gone; the router once no goal can flow any more."""
 
     def stop(self) -> dict[str, int | None]:
-        """SIGTERM stage by stage (see STOP_STAGES), SIGKILL what is still there after the timeout."""
+        """SIGTERM in dependency order (see STOP_AFTER), SIGKILL what is still there when the budget
+        (``stop_timeout_s``) is spent; a killed process's shared-memory segments are removed."""
         self._stopping = True
-        deadline = time.monotonic() + self.stop_timeout_s
-        staged = [n for stage in self.STOP_STAGES for n in stage]
-        stages = [list(st) for st in self.STOP_STAGES] + [[n for n in self.services if n not in staged]]
-        for stage in stages:
-            procs = [self.procs[n] for n in stage if n in self.procs and self.procs[n].poll() is None]
-            for p in procs:
-                p.send_signal(signal.SIGTERM)
-            # wait for this stage (at most 1.5 s: a stuck service must not hold up the others' stop)
-            t_end = min(deadline, time.monotonic() + 1.5)
-            for p in procs:
-                try:
-                    p.wait(timeout=max(0.01, t_end - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
-        for p in self.procs.values():          # whatever is left gets the rest of the budget
-            try:
-                p.wait(timeout=max(0.01, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-        for name, p in self.procs.items():
+        t0 = time.monotonic()
+        deadline = t0 + self.stop_timeout_s
+        live = {n: p for n, p in self.procs.items() if p.poll() is None}
+        signalled: dict[str, float] = {}
+        # a service whose predecessors hang gets its SIGTERM at the latest after this share of the budget
+        share = self.stop_timeout_s / 3.0
+        while time.monotonic() < deadline:
+            now = time.monotonic()
+            for n, p in live.items():
+                if n in signalled:
+                    continue
+                waits = [w for w in self.STOP_AFTER.get(n, ()) if w in live]
+                ready = all(self.procs[w].poll() is not None for w in waits)
+                late = waits and now - max(signalled.get(w, now) for w in waits) >= share
+                if ready or late:
+                    if waits and not ready:
+                        self.log(f"[up] {n}: stopping although {', '.join(waits)} did not stop yet")
+                    p.send_signal(signal.SIGTERM)
+                    signalled[n] = now
+            if all(p.poll() is not None for p in live.values()):
+                break
+            time.sleep(0.01)
+        for name, p in live.items():
             if p.poll() is None:
+                segments = _shm_segments(p.pid)     # everybody else is gone or killed too: nobody needs them
                 self.log(f"[up] {name} did not stop in time: killed")
                 p.kill()
                 p.wait(timeout=2.0)
+                for path in segments:
+                    try:
+                        os.unlink(path)
+                        self.log(f"[up] removed {path} of {name}")
+                    except OSError:
+                        pass
+        self.stop_s = time.monotonic() - t0
         try:
             self.watcher.close()
             self._session_cm.__exit__(None, None, None)

@@ -118,9 +118,11 @@ def test_holds_still_at_home_then_follows_a_short_square(running):
     assert status.get().mode == "hold"
 
 
-def test_clean_shutdown_with_sigterm(tmp_path):
-    """SIGTERM to `cdpr up` ends every process within the bound, with exit status 0 and no leftovers."""
+def test_clean_shutdown_with_sigterm_under_load(tmp_path):
+    """SIGTERM to `cdpr up` while DVS runs ends every process within 5 s, exit status 0, winches held on exit,
+    no orphans, no leftovers (shared memory, sockets)."""
     cfg = private_config(tmp_path)
+    r = robot_mod.load(cfg)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--config", str(cfg), "--sim"],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
@@ -133,17 +135,60 @@ def test_clean_shutdown_with_sigterm(tmp_path):
     assert any("running" in line for line in out), "".join(out[-40:])
     children = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
     assert len(children) >= 6
+    with transport.open_session(zenoh_config_for(r, "monitor")) as s:       # the load: DVS on a square
+        status = transport.Latest(s, M.control_status(r.name), M.CONTROL_STATUS, dims={"n": 3, "dof": 3})
+        cmd = transport.Publisher(s, M.mode_cmd(r.name), M.MODE_COMMAND)
+        assert status.wait_new(30.0) is not None
+        t_end = time.time() + 30.0
+        while time.time() < t_end and status.get().mode != "dvs":
+            cmd.put(mode="", action="arm", args={})
+            cmd.put(mode="dvs", action="start", args={"side_m": 0.04, "speed_mps": 0.05, "settle_s": 0.3})
+            status.wait_new(1.0)
+        assert status.get().mode == "dvs", status.get().hold_cause
     t0 = time.time()
     p.send_signal(signal.SIGTERM)
     rest = p.communicate(timeout=30)[0]
     elapsed = time.time() - t0
-    print(f"shutdown took {elapsed:.2f} s")
+    print(f"shutdown under load took {elapsed:.2f} s")
     assert p.returncode == 0, rest[-2000:]
-    assert elapsed < 12.0                               # the launcher kills what is left after 10 s
-    assert "stopped: {" in rest and "killed" not in rest
+    assert elapsed < 5.0, rest[-2000:]                 # the launcher kills what is left after 4.5 s
+    assert "stopped: {" in rest and "killed" not in rest, rest[-2000:]
+    assert "[winch]" in rest and "exit (hold)" in rest, rest[-2000:]
     for pid in children:
         assert not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split()[2] == "Z"
     import hashlib
     ring = "cdpr-pisaro2-frames-" + hashlib.sha1(str((tmp_path / "run").resolve()).encode()).hexdigest()[:8]
     assert ring not in os.listdir("/dev/shm")
     assert not (tmp_path / "run" / "imu.sock").exists()
+
+
+def test_launcher_kills_a_stuck_service_within_the_budget_and_removes_its_shared_memory(tmp_path):
+    """A service that ignores SIGTERM is killed when the budget is spent, and the segments it had
+    mapped are unlinked; the others still stop in order."""
+    import multiprocessing.shared_memory as shm_mod
+    cfg = private_config(tmp_path)
+    seg = shm_mod.SharedMemory(create=True, size=4096)
+    name = seg.name
+    from multiprocessing import resource_tracker
+    resource_tracker.unregister(seg._name, "shared_memory")   # the stuck process owns it from now on
+    seg.close()
+    stuck = ("import signal, sys, time\n"
+             "from multiprocessing import shared_memory, resource_tracker\n"
+             "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+             f"s = shared_memory.SharedMemory(name={name!r})\n"
+             "resource_tracker.unregister(s._name, 'shared_memory')\n"
+             "print('mapped', flush=True)\n"
+             "time.sleep(60)\n")
+    st = Stack(cfg, sim=False, services=[], log=lambda line: None, stop_timeout_s=1.0)
+    st.procs["camera"] = subprocess.Popen([sys.executable, "-c", stuck], stdout=subprocess.PIPE, text=True)
+    assert st.procs["camera"].stdout.readline().strip() == "mapped"
+    st.watcher = None
+    st._session_cm = None
+    logs = []
+    st.log = logs.append
+    t0 = time.monotonic()
+    codes = st.stop()
+    assert time.monotonic() - t0 < 4.0
+    assert codes["camera"] == -signal.SIGKILL
+    assert any("camera did not stop in time: killed" in ln for ln in logs)
+    assert name not in os.listdir("/dev/shm"), logs
