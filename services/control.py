@@ -37,6 +37,7 @@ from stack.clock import Rate, now_ns
 from stack.control import DVS, IKC, KVS, Hold, Measurements, Teleop, VS25D, VS25DTracking
 from stack.errors import InfeasibleWrench, NonFiniteInput
 from stack.trajectory import Square
+from stack.vs25d import tag_setup
 
 from .common import ServiceContext, service_main
 
@@ -164,8 +165,8 @@ class Controller:
             t = r.config["control"].get("teleop") or {}
             return Teleop(r, X0, max_velocity=t.get("max_velocity", 0.05), turbo=t.get("turbo", 1.0))
         if mode in TAG_LAWS:
-            from sim.experiments import acrobot_setup   # the experiment's desired pose and hand-eye
-            pTc, _, cdMo, _, X_init = acrobot_setup(r)
+            task = tag_setup(r)                 # hand-eye, desired and initial tag poses from the config
+            pTc, cdMo, X_init = task.pTc, task.cdMo, task.X_init
             X0 = np.array([float(args[k]) for k in ("x0", "y0", "z0", "rx0", "ry0", "rz0")]) \
                 if "x0" in args else X_init
             if mode == "vs25d":

@@ -17,7 +17,7 @@ import numpy as np
 from stack import geometry as geo
 from stack.control import Measurements, VS25D, VS25DTracking
 from stack.control.vs25d import AdaptiveGain
-from stack.vs25d import centre_point
+from stack.vs25d import centre_point, tag_setup
 
 from .physics import KinematicPlant
 from .square import (IDEAL_SENSING, REALISTIC_ERRORS, REALISTIC_SENSING, ModelErrors, Sensing, SquareResult,
@@ -55,15 +55,10 @@ PERTURBATIONS = {
 
 
 def acrobot_setup(robot):
-    """(pTc, bTo, cdMo, cMo_init, X_init): the experiment of zake2020 VI-D on this robot description."""
-    cam = robot.config["camera"]
-    pTc = geo.homogeneous(geo.rot_xyz(np.radians(cam["hand_eye_rxyz_deg"])), cam["hand_eye_m"])
-    t = cam["tag_pose_m_deg"]
-    bTo = geo.homogeneous(geo.rot_xyz(np.radians(t[3:])), t[:3])
-    cdMo = geo.homogeneous(geo.rot_xyz(np.radians([-180.0, 0.0, -180.0])), [0.0, 0.0, 0.09])
-    cMo_init = geo.homogeneous(geo.rot_xyz(np.radians([-157.0, -18.0, -176.0])), [-0.022, 0.136, 0.449])
-    bTp_init = bTo @ geo.inv_homogeneous(cMo_init) @ geo.inv_homogeneous(pTc)
-    return pTc, bTo, cdMo, cMo_init, geo.matrix_to_pose_vector(bTp_init)
+    """(pTc, bTo, cdMo, cMo_init, X_init): the experiment of zake2020 VI-D on this robot description
+    (``stack.vs25d.tag_setup``)."""
+    t = tag_setup(robot)
+    return t.pTc, t.bTo, t.cdMo, t.cMo_init, t.X_init
 
 
 @dataclass

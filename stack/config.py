@@ -332,6 +332,10 @@ ROBOT_SCHEMA: dict = {
             "threshold": _positive("stop when ||s - s*_fin|| is below this"),
             "mean_velocity": Field("array", "v of eq. (22): desired mean feature velocity", shape=(6,),
                                    required=False, min=0.0, min_exclusive=True),
+            "desired_tag_pose_m_deg": Field("array", "c*M_o: the tag's pose in the desired camera frame, x, y, z, "
+                                            "rx, ry, rz (XYZ deg)", shape=(6,), required=False),
+            "initial_tag_pose_m_deg": Field("array", "cM_o at the start of the experiment (zake2020 VI-D), same "
+                                            "convention", shape=(6,), required=False),
         },
         "teleop": {
             "__optional__": True,

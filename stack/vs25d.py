@@ -18,13 +18,15 @@ expressed in the current camera frame, with (eq. 9-12, erratum of eq. 12 applied
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import inv_homogeneous, skew, theta_u
+from .errors import ConfigError
+from .geometry import homogeneous, inv_homogeneous, matrix_to_pose_vector, rot_xyz, skew, theta_u
 
 __all__ = ["features", "desired_features", "interaction_matrix", "L_omega", "adjoint", "AdaptiveGain",
-           "centre_point"]
+           "centre_point", "TagSetup", "tag_setup"]
 
 
 def centre_point(cMo) -> np.ndarray:
@@ -110,3 +112,43 @@ class AdaptiveGain:
     def __call__(self, x: float) -> float:
         d = self.l0 - self.linf
         return d * math.exp(-(self.slope / d) * x) + self.linf
+
+
+@dataclass(frozen=True)
+class TagSetup:
+    """The eye-in-hand servo task of a robot description (zake2020 VI-D).
+
+    pTc : camera pose in the platform frame (hand-eye); bTo : the tag in the base frame;
+    cdMo : the tag in the desired camera frame; cMo_init : the tag seen from the initial pose;
+    X_init : the initial platform pose (x, y, z, XYZ angles) that cMo_init implies.
+    """
+
+    pTc: np.ndarray
+    bTo: np.ndarray
+    cdMo: np.ndarray
+    cMo_init: np.ndarray
+    X_init: np.ndarray
+
+
+def _pose(v) -> np.ndarray:
+    v = np.asarray(v, float)
+    return homogeneous(rot_xyz(np.radians(v[3:])), v[:3])
+
+
+def tag_setup(robot) -> TagSetup:
+    """The servo task from ``[camera]`` (hand_eye_m, hand_eye_rxyz_deg, tag_pose_m_deg) and
+    ``[control.vs25d]`` (desired_tag_pose_m_deg, initial_tag_pose_m_deg); ConfigError names what is missing."""
+    cam = robot.config.get("camera") or {}
+    vs = (robot.config.get("control") or {}).get("vs25d") or {}
+    src = getattr(robot, "source", "<robot>")
+    for table, key, have in (("camera", "hand_eye_m", cam), ("camera", "hand_eye_rxyz_deg", cam),
+                             ("camera", "tag_pose_m_deg", cam), ("control.vs25d", "desired_tag_pose_m_deg", vs),
+                             ("control.vs25d", "initial_tag_pose_m_deg", vs)):
+        if have.get(key) is None:
+            raise ConfigError(src, f"{table}.{key}", "a value (the eye-in-hand servo task needs it)")
+    pTc = homogeneous(rot_xyz(np.radians(cam["hand_eye_rxyz_deg"])), cam["hand_eye_m"])
+    bTo = _pose(cam["tag_pose_m_deg"])
+    cdMo = _pose(vs["desired_tag_pose_m_deg"])
+    cMo_init = _pose(vs["initial_tag_pose_m_deg"])
+    bTp_init = bTo @ inv_homogeneous(cMo_init) @ inv_homogeneous(pTc)
+    return TagSetup(pTc, bTo, cdMo, cMo_init, matrix_to_pose_vector(bTp_init))

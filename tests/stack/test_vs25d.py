@@ -105,3 +105,25 @@ def test_tracking_beats_classic_under_v1(acrobot):
     assert classic.image_mean_px > 3.0 * track.image_mean_px
     assert classic.space_max_m > 3.0 * track.space_max_m
     assert classic.space_mean_m > 3.0 * track.space_mean_m
+
+
+def test_tag_setup_from_the_config_and_a_clear_error_without_it(acrobot, tmp_path):
+    import re
+
+    from stack import geometry as geo
+    from stack import robot as robot_mod
+    from stack.errors import ConfigError
+    from stack.vs25d import tag_setup
+    t = tag_setup(acrobot)
+    # zake2020 VI-D: the desired pose puts the tag 9 cm in front of the camera, facing it
+    np.testing.assert_allclose(t.cdMo[:3, 3], [0.0, 0.0, 0.09])
+    np.testing.assert_allclose(t.cdMo[:3, :3], geo.rot_xyz(np.radians([-180.0, 0.0, -180.0])), atol=1e-12)
+    # X_init closes the loop base -> platform -> camera -> tag
+    bTp = geo.pose_vector_to_matrix(t.X_init)
+    np.testing.assert_allclose(bTp @ t.pTc @ t.cMo_init, t.bTo, atol=1e-9)
+    src = open(acrobot.source).read()
+    cut = re.sub(r"^desired_tag_pose_m_deg = .*$", "", src, flags=re.M)
+    p = tmp_path / "acrobot.toml"
+    p.write_text(cut)
+    with pytest.raises(ConfigError, match="control.vs25d.desired_tag_pose_m_deg"):
+        tag_setup(robot_mod.load(p))
