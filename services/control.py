@@ -34,7 +34,7 @@ import numpy as np
 
 from stack import messages, safety
 from stack.clock import Rate, now_ns
-from stack.control import DVS, IKC, KVS, Hold, Measurements, Teleop, VS25D, VS25DTracking
+from stack.control import DVS, IKC, KVS, Measurements, Teleop, VS25D, VS25DTracking
 from stack.errors import InfeasibleWrench, NonFiniteInput
 from stack.trajectory import Square
 from stack.vs25d import tag_setup
@@ -271,7 +271,6 @@ def run(ctx: ServiceContext) -> None:
     tele = ctx.latest(messages.teleop_cmd(name), messages.TELEOP_COMMAND, polled=True)
     commands: list = []
     lock = threading.Lock()
-    new_pose = threading.Event()
 
     def on_cmd(rec):
         with lock:

@@ -36,6 +36,8 @@ import numpy as np
 
 from stack.errors import ConfigError
 
+from .entry import command_main
+
 __all__ = ["main", "add_arguments", "run_cli", "DVS_VARIANTS", "RETUNED", "square_experiment",
            "servo25d_experiment", "dvs_margins", "run_square_stack"]
 
@@ -547,14 +549,7 @@ def run_cli(args) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="cdpr experiment")
-    add_arguments(p)
-    args = p.parse_args(argv)
-    try:
-        return run_cli(args)
-    except ConfigError as e:
-        print(f"cdpr experiment: configuration error: {e}", file=sys.stderr)
-        return 2
+    return command_main("cdpr experiment", add_arguments, run_cli, argv)
 
 
 if __name__ == "__main__":

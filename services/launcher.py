@@ -20,9 +20,9 @@ import time
 from pathlib import Path
 
 from stack import transport
-from stack.errors import ConfigError
 
 from .common import zenoh_config_for
+from .entry import command_main
 
 __all__ = ["Stack", "main", "add_arguments", "run_cli"]
 
@@ -210,14 +210,7 @@ def run_cli(args) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="cdpr up")
-    add_arguments(p)
-    args = p.parse_args(argv)
-    try:
-        return run_cli(args)
-    except ConfigError as e:
-        print(f"cdpr up: configuration error: {e}", file=sys.stderr)
-        return 2
+    return command_main("cdpr up", add_arguments, run_cli, argv)
 
 
 if __name__ == "__main__":

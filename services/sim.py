@@ -17,7 +17,6 @@ memory removed).
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 import time

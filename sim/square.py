@@ -18,7 +18,7 @@ Errors are measured on the TRUE pose against the reference.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 

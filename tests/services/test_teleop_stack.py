@@ -5,7 +5,6 @@ import socket
 import time
 
 import numpy as np
-import pytest
 
 from services.common import zenoh_config_for
 from services.launcher import ORDER_SIM, Stack

@@ -5,9 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
-from stack import geometry as geo
 from stack import workspace as ws
 from stack.workspace import PerturbationBounds
 
