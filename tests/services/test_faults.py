@@ -90,8 +90,8 @@ class Log:
 class Rig:
     """A running stack, a session of the test and recorders of the keys the checks need."""
 
-    def __init__(self, tmp_path):
-        self.cfg = private_config(tmp_path, tolerant=False)     # the deployment input ages
+    def __init__(self, tmp_path, tolerant: bool = False):
+        self.cfg = private_config(tmp_path, tolerant=tolerant)  # default: the deployment input ages
         self.robot = robot_mod.load(self.cfg)
         self.name = self.robot.name
         self.lines: list[str] = []
@@ -279,8 +279,8 @@ class Rig:
 
 
 @contextlib.contextmanager
-def rig(tmp_path):
-    r = Rig(tmp_path)
+def rig(tmp_path, tolerant: bool = False):
+    r = Rig(tmp_path, tolerant)
     try:
         yield r.start()
     except BaseException:
