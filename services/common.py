@@ -46,7 +46,13 @@ def zenoh_config_for(robot, service: str, override_path: str | None = None, list
 
     ``service`` listens on its own locator (if it has one) and connects to all the others; multicast and
     gossip scouting stay off. Unknown services (the monitor, a script) only connect.
+
+    With a ``[services.tls]`` table every locator becomes ``tls/`` and the session carries the identity
+    ``service`` (``certs_dir/<service>.pem``/``.key``, mutual authentication against ``certs_dir/ca.pem``)
+    and the access-control rules of ``[services.tls].acl`` (see :func:`services.certs.tls_overrides`).
     """
+    from .certs import secure_plan
+
     svc = robot.config.get("services") or {}
     base = Path(robot.source).resolve().parent
     path = override_path or (str(base / svc["zenoh_config"]) if svc.get("zenoh_config") else None)
@@ -55,7 +61,9 @@ def zenoh_config_for(robot, service: str, override_path: str | None = None, list
     others = [ep for name, ep in eps.items() if name != service]
     if service not in eps and svc.get("router_endpoint"):
         others.append(svc["router_endpoint"])      # clients also see the router (and its token)
-    return transport.make_config(path, mode="peer", listen=own, connect=others, multicast=False, gossip=False)
+    own, others, overrides = secure_plan(robot, service, own, others)
+    return transport.make_config(path, mode="peer", listen=own, connect=others, multicast=False, gossip=False,
+                                 overrides=overrides)
 
 
 class _Notifier:

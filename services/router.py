@@ -18,10 +18,15 @@ __all__ = ["run", "main", "router_config"]
 
 
 def router_config(robot):
+    """Listens on ``[services].router_endpoint`` and connects to every service; with ``[services.tls]``
+    over TLS as the identity ``router`` (which the access rules give no command rights)."""
+    from .certs import secure_plan
     svc = robot.config.get("services") or {}
     eps = list((svc.get("endpoints") or {}).values())
-    return transport.make_config(None, mode="router", listen=[svc.get("router_endpoint", "tcp/127.0.0.1:7447")],
-                                 connect=eps, multicast=False, gossip=False)
+    listen, connect, overrides = secure_plan(robot, "router", [svc.get("router_endpoint", "tcp/127.0.0.1:7447")],
+                                             eps)
+    return transport.make_config(None, mode="router", listen=listen, connect=connect, multicast=False,
+                                 gossip=False, overrides=overrides)
 
 
 def run(ctx: ServiceContext) -> None:

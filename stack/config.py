@@ -370,6 +370,15 @@ ROBOT_SCHEMA: dict = {
                            required=False, default={}),
         "run_dir": Field("str", "where the sim links its devices and services keep runtime files",
                          required=False, default="/tmp/cdpr"),
+        "tls": {
+            "__optional__": True,
+            "certs_dir": Field("str", "ca.pem and <service>.pem/.key (python -m services.certs DIR), relative "
+                                      "to this file; every endpoint becomes tls/ with mutual authentication"),
+            "acl": Field("str", "zenoh JSON5 file with the access_control rules, relative to this file",
+                         required=False, default="zenoh/secure/acl.json5"),
+            "verify_name": Field("bool", "check the listener's certificate subjectAltName against its address",
+                                 required=False, default=True),
+        },
         "winch": {
             "__optional__": True,
             "port": Field("str", "serial device of the RS485 adapter"),
