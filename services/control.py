@@ -196,12 +196,19 @@ class Controller:
 
     # ------------------------------------------------------------------ one tick
     def tick(self, now: float, dt: float, m: Measurements, ages: dict, present_l2=None,
-             valid_pose: bool = True, dead: str | None = None) -> tuple[np.ndarray | None, str]:
-        """Decide the winch goal of this tick: (goal or None if nothing is known yet, goal mode)."""
+             valid_pose: bool = True, dead: str | None = None,
+             doubts: dict | None = None) -> tuple[np.ndarray | None, str]:
+        """Decide the winch goal of this tick: (goal or None if nothing is known yet, goal mode).
+
+        ``doubts`` maps an input name to why it cannot be trusted although it is fresh (a velocity flagged
+        by the IMU service, a motor reporting a hardware error): a law that needs that input holds.
+        """
         n = self.robot.n_cables
         if dead:
             self.hold(f"service lost: {dead}", present_l2)
         cause = safety.freshness_cause(ages, self.limits, self.required_inputs())
+        if cause is None and doubts:
+            cause = next((doubts[k] for k in self.required_inputs() if doubts.get(k)), None)
         if cause is None and "pose" in self.required_inputs() and not valid_pose:
             cause = "pose invalid (camera lost the target)"
         if cause:
@@ -319,6 +326,7 @@ def run(ctx: ServiceContext) -> None:
             vflags = int(v.flags) if v is not None else 0
             if v is not None and vflags & messages.VELOCITY_FLAGS["stale"]:
                 ages["velocity"] = math.inf
+            doubts = {"velocity": _velocity_doubt(vflags), "winch": _winch_doubt(w, r)}
             teleop = None
             if tc is not None and _age(tc, now_w) < 0.25:
                 teleop = np.asarray(tc.vel, float)
@@ -340,7 +348,7 @@ def run(ctx: ServiceContext) -> None:
             if ctx.estop.is_set():          # after the commands: an arm + start cannot run a tick
                 ctl.hold(f"e-stop ({ctx.estop_reason})", present)
             n_events = len(ctl.events)
-            goal, gmode = ctl.tick(t_start, dt, m, ages, present, valid_pose=valid, dead=dead)
+            goal, gmode = ctl.tick(t_start, dt, m, ages, present, valid_pose=valid, dead=dead, doubts=doubts)
             if len(ctl.events) != n_events or (ctl.events and ctl.events[-1] != last_event):
                 last_event = ctl.events[-1] if ctl.events else ""
                 ctx.log.warning("%s", last_event)
@@ -359,6 +367,27 @@ def run(ctx: ServiceContext) -> None:
             ctx.watchdog()
     finally:
         watcher.close()
+
+
+DOUBTFUL_VELOCITY = ("bias_step", "saturated", "not_initialised")
+"""Velocity flags that hold a law needing the velocity (``bus_error``, a skipped read, and
+``integrator_reset`` do not: the estimate stays valid across them)."""
+
+
+def _velocity_doubt(flags: int) -> str | None:
+    bad = [k for k in DOUBTFUL_VELOCITY if flags & messages.VELOCITY_FLAGS[k]]
+    return f"velocity flagged {'+'.join(bad)}" if bad else None
+
+
+def _winch_doubt(w, robot) -> str | None:
+    """A motor reporting a hardware error in the winch state (the winch service also raises the e-stop)."""
+    if w is None:
+        return None
+    for k, bits in enumerate(w.error_bits or ()):
+        if bits:
+            ids = robot.winch.ids
+            return f"winch motor {ids[k] if k < len(ids) else k} hardware error 0x{int(bits):02x}"
+    return None
 
 
 def _vector(text, n: int, name: str) -> np.ndarray:

@@ -25,7 +25,12 @@ Faults
   re-configured (it may have been power-cycled), the estimator is reset (``integrator_reset`` for
   :data:`SETTLE_TIME_CONSTANTS` filter time constants) and the status returns to ``running``.
 - Saturation: a sample within 0.1 % of a full scale sets ``saturated``.
-- Bias step: :class:`BiasStepDetector` (documented there) sets ``bias_step``.
+- Bias step: :class:`BiasStepDetector` (documented there) sets ``bias_step``. It is fed the linear
+  acceleration in the world frame (the specific force rotated by the estimator's orientation, gravity
+  removed: :func:`stack.estimation.planar_specific_force_to_world`), whose mean is zero whatever the
+  platform's orientation, so a swaying platform (the DVS loop makes PiSaRo2 sway by a few
+  10 mrad) does not re-anchor it; the rotation gate is off. A jump of that orientation by more than
+  :data:`BIAS_THETA_JUMP_RAD` (the first vision pose, a re-initialised observer) re-anchors it.
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ from stack import messages
 from stack.clock import Rate
 from stack.devices.mpu9150 import MPU9150, STANDARD_GRAVITY, ImuSample
 from stack.errors import BusError, ConfigError, DeviceFault, MessageError, NonFiniteInput
-from stack.estimation import ComplementaryObserver, ImuVelocityEstimator
+from stack.estimation import ComplementaryObserver, ImuVelocityEstimator, planar_specific_force_to_world
 
 from .common import ServiceContext, service_main
 
@@ -82,6 +87,11 @@ RAW_DECIMATION = 1
 """Publish every n-th raw sample (1: every sample)."""
 OBSERVER_POSE_QUEUE = 64
 """Poses buffered between two loop ticks for the observer (bounded, oldest dropped)."""
+BIAS_THETA_JUMP_RAD = 0.03
+"""A change of the estimator's orientation at a vision pose beyond this re-anchors the bias-step detector
+(rad): 0.03 rad moves the projection of gravity by 0.3 m/s^2, twice the detector's threshold. Smaller
+corrections are the vision delay on a swaying platform (0.05 rad/s times a late frame's 0.2 s is 0.01 rad),
+which must not re-anchor it (the reference would swallow a bias step)."""
 SATURATION_FRACTION = 0.999
 """A reading above this fraction of the full scale counts as saturated."""
 
@@ -190,6 +200,13 @@ class BiasStepDetector:
         self.suspected = False
         self.events = 0
 
+    def reanchor(self) -> None:
+        """Take the present fast mean as the reference and clear the flag (the input's meaning changed)."""
+        if self.fast is not None:
+            self.ref = list(self.fast)
+        self.since = None
+        self.suspected = False
+
     def reset(self, f_xy=None) -> None:
         """Start again, optionally from a known mean in-plane specific force (m/s^2)."""
         self.fast = None if f_xy is None else [float(f_xy[0]), float(f_xy[1])]
@@ -259,6 +276,11 @@ class VelocitySource:
             raise ValueError(f"velocity source {kind!r}")
         self.pose: tuple[float, tuple[float, float, float]] | None = None
         self.reset_until: float | None = None
+
+    @property
+    def theta(self) -> float:
+        """The estimator's orientation (rad): vision-anchored, propagated with the gyro."""
+        return float(self.est.theta)
 
     @property
     def initialised(self) -> bool:
@@ -427,8 +449,8 @@ def run(ctx: ServiceContext) -> None:
                      *bias, g_meas, rate_set, kind)
         src = VelocitySource(kind, rate_set, float(imu["highpass_cutoff_Hz"]), g_meas)
         mean_f = [sum(s.accel_mps2[i] for s in window) / len(window) for i in range(2)]
-        detector = BiasStepDetector()
-        detector.reset(mean_f)
+        detector = BiasStepDetector(gyro_quiet_rps=math.inf)     # world frame: no rotation gate
+        detector.reset(planar_specific_force_to_world(src.theta, mean_f[0], mean_f[1], g_meas))
         ctx.counters.update(samples=0, bus_errors=ctx.counters.get("bus_errors", 0), overruns=0, bias_steps=0)
         ctx.ready()
 
@@ -483,9 +505,10 @@ def run(ctx: ServiceContext) -> None:
                 ctx.log.info("IMU reads recovered")
                 ctx.publish_status()
                 src.reset(t)
-                detector.reset()
+                detector.reanchor()
                 missed = True
             # ---- poses (loop thread only: the estimators are not thread-safe)
+            theta_before = src.theta
             if kind == "imu":
                 rec = pose_sub.get_received()
                 if rec is not None and rec is not last_pose_seen:
@@ -502,6 +525,9 @@ def run(ctx: ServiceContext) -> None:
                         src.on_pose((p_ns - epoch_ns) * 1e-9, X)
                     except NonFiniteInput:
                         ctx.count("bad_poses")
+            if abs(src.theta - theta_before) > BIAS_THETA_JUMP_RAD:
+                detector.reanchor()
+                ctx.count("bias_reanchors")
             # ---- estimate
             gc = (g[0] - bias[0], g[1] - bias[1], g[2] - bias[2])
             try:
@@ -513,7 +539,8 @@ def run(ctx: ServiceContext) -> None:
                 flags |= FLAGS["saturated"]
                 ctx.count("saturated")
             events = detector.events
-            if detector.update(t, a[0], a[1], gc[2]):
+            ax, az = planar_specific_force_to_world(src.theta, a[0], a[1], g_meas)
+            if detector.update(t, ax, az, gc[2]):
                 flags |= FLAGS["bias_step"]
                 if detector.events != events:
                     ctx.count("bias_steps")

@@ -6,14 +6,30 @@ Each cycle, on absolute deadlines at ``[services.winch].rate_hz`` (`stack.clock.
    goal_timeout_ms``), in ``position`` mode and within the step limit of the last applied goal
    (`max_goal_step_m`); otherwise hold the last applied goal (stale or missing goals, ``hold``
    mode, refused jumps are counted). While the e-stop is engaged, or a motor reports a hardware
-   error, the present positions are held and goals are refused; an e-stop release (ESTOP with
+   error, the last applied goals are held and goals are refused; an e-stop release (ESTOP with
    ``engaged=False``) lets goals in again, still under the step limit from the held position;
 2. one bus cycle (`stack.devices.dynamixel.WinchBus`): GroupSyncWrite of the goal, GroupSyncRead of
    current, velocity and position;
 3. publish `messages.WINCH_STATE` with ``stamp_ns`` = time of the read.
 
 A failed bus cycle is retried on the next one; after `MAX_BUS_FAILURES` consecutive failures the
-service raises the e-stop. On exit the motors hold (torque on) or turn torque off, as
+service raises the e-stop.
+
+Hardware errors (XM430 Hardware Error Status, e.g. 0x20 overload): the motor has shut down (torque off
+until a Reboot instruction, e-Manual "Shutdown"). The service then
+
+- holds every winch at its last applied goal (not at the present positions: under load those differ
+  from the goals by the servo error, and stepping to them would let the cables give way) and refuses
+  goals;
+- names the motor: WINCH_STATE ``error_bits`` (cable order) and ``torque = False``, the status counters
+  ``fault_id<ID>`` (its error bits, while latched) and ``hw_faults``, state ``degraded``, and the
+  e-stop it raises, whose reason starts with ``motor <ID>: hardware error 0x..`` (so the control holds
+  with a cause naming the motor);
+- reboots the faulted motors only when the e-stop is released (the operator's acknowledgement; a
+  reboot is never automatic: on the robot it is done with the cable braked or unloaded), then brings
+  each one back holding where it is (gains rewritten, Goal Position = Present Position, torque on).
+  A motor whose position after the reboot is more than half a turn from the one before (a lost
+  multi-turn count) is not trusted: the e-stop is raised again. The control still needs an ``arm``. On exit the motors hold (torque on) or turn torque off, as
 ``[services.winch].on_exit`` says. With ``--sim`` the bus is the simulator's pty ``run_dir/dynamixel``.
 
     python -m services.winch --config configs/pisaro2.toml [--sim]
@@ -51,6 +67,13 @@ JUMP_FACTOR = 5.0
 
 BUS_WATCHDOG_S = None
 """Bus Watchdog period written to the motors (None: off). Candidate config key."""
+
+REBOOT_WAIT_S = 2.0
+"""How long a rebooted motor may take to answer a ping again, s (the XM430 answers the Reboot
+instruction, then restarts)."""
+
+REBOOT_POLL_S = 0.02
+"""Ping period while waiting for a rebooted motor, s."""
 
 STATS_EVERY = 200
 """Cycles between updates of the cycle-time counters."""
@@ -123,7 +146,7 @@ class _CycleStats:
 
 def run(ctx) -> None:
     """The winch loop; returns when ``ctx.stop`` is set (see the module docstring)."""
-    from stack.devices.dynamixel import MotorFault, WinchBus
+    from stack.devices.dynamixel import MotorFault, WinchBus, decode_hardware_error
 
     cfg = ctx.svc_cfg.get("winch")
     if not cfg:
@@ -166,6 +189,8 @@ def run(ctx) -> None:
         torque = want_torque = True
         failures = 0
         estop_raised = False
+        faulted: dict[int, int] = {}        # motor ID -> Hardware Error Status, latched until rebooted
+        reboot_due = False
         rate = Rate(period)
         log.info("winch bus up on %s: ids %s, %.0f Hz, max goal step %.2f mm per cycle", port, w.ids,
                  cfg["rate_hz"], 1e3 * max_goal_step_m(v_max, period))
@@ -184,8 +209,10 @@ def run(ctx) -> None:
                     cause = "estop"
                     ctx.count("estop_holds")
                 elif fresh:
-                    ctx.count("goal_refused_estop")
-            elif cause == "fault":
+                    ctx.count("goal_refused_fault" if faulted else "goal_refused_estop")
+            elif faulted:
+                # the e-stop raised for the fault was released: the operator acknowledges it
+                reboot_due = True
                 if fresh:
                     ctx.count("goal_refused_fault")
             elif msg is None:
@@ -205,6 +232,13 @@ def run(ctx) -> None:
             t0 = time.perf_counter()
             fault = reading = None
             try:
+                if reboot_due:
+                    reboot_due = False
+                    held = _reboot_motors(ctx, bus, w, cfg, faulted, held)
+                    faulted.clear()
+                    cause = "rebooted"
+                    ctx.state = "running"
+                    ctx.publish_status()
                 if pending_hold:
                     held, held_stamp = list(_read_any(bus).ticks), None
                     pending_hold = False
@@ -229,15 +263,26 @@ def run(ctx) -> None:
             except DeviceFault as exc:
                 ctx.count("device_errors")
                 log.warning("device error: %s", exc)
+                if faulted:         # a failed reboot: still faulted, the operator must see it again
+                    ctx.raise_estop(f"motor {next(iter(faulted))}: reboot failed: {exc}")
             stats.add(time.perf_counter() - t0)
             if reading is not None:
                 failures, estop_raised = 0, False
-                if fault is not None and cause != "fault":
-                    held, held_stamp, cause = list(reading.ticks), None, "fault"
-                    log.error("%s: holding all winches", fault)
-                elif fault is None and cause == "fault":
-                    cause = "cleared"
-                    log.info("hardware errors cleared")
+                new = {} if fault is None else {i: b for i, b in fault.errors.items() if faulted.get(i) != b}
+                if new:
+                    first = not faulted
+                    faulted.update(new)
+                    held_stamp, cause = None, "fault"    # keep ``held``: the goals last applied
+                    ctx.count("hw_faults")
+                    for i, b in new.items():
+                        ctx.counters[f"fault_id{i}"] = int(b)
+                    ctx.state = "degraded"
+                    text = "; ".join(f"motor {i}: hardware error 0x{b:02x} ({', '.join(decode_hardware_error(b))})"
+                                     for i, b in faulted.items())
+                    log.error("%s: holding all winches at their last goals%s", text,
+                              "" if first else " (one more motor)")
+                    ctx.raise_estop(f"{text}; all winches hold, release the e-stop to reboot")
+                    ctx.publish_status()
                 for i, bits in zip(w.ids, reading.error_bits):
                     if bits:
                         ctx.counters[f"hw_error_bits_id{i}"] = int(bits)
@@ -257,6 +302,63 @@ def run(ctx) -> None:
             bus.close(on_exit)
         except Exception as e:          # the bus may be gone already (adapter unplugged, sim stopped)
             log.error("closing the bus (%s) failed: %s", on_exit, e)
+
+
+def _reboot_motors(ctx, bus, w, cfg, faulted: dict, held: list) -> list:
+    """Reboot the motors in ``faulted`` and bring each back holding where it is; returns the new ``held``.
+
+    The Reboot instruction clears Hardware Error Status; the XM430 restarts with its RAM defaults
+    (torque off, default gains, Goal Position = Present Position; e-Manual "Reboot"), EEPROM (ID,
+    Operating Mode, Return Delay Time) kept. Each motor is pinged until it answers (`REBOOT_WAIT_S`),
+    its gains are written again, its Goal Position set to its Present Position, then its torque turned
+    on. The other motors keep their goals.
+
+    Uses the driver's transaction helpers (``WinchBus._transact``, ``_write``) until the driver has a
+    reboot call of its own.
+
+    Raises
+    ------
+    BusError
+        The motor did not answer after the reboot.
+    DeviceFault
+        Its position moved by more than half a turn across the reboot (multi-turn count lost: the cable
+        zero is no longer known), or a protocol error.
+    """
+    held = list(held)
+    half_turn = bus.pulses_per_rev // 2
+    for dxl_id in list(faulted):
+        k = bus.ids.index(dxl_id)
+        before = None if bus.last is None else int(bus.last.ticks[k])
+
+        def reboot(i=dxl_id):
+            result, error = bus._ph.reboot(bus._port, i)
+            return result, error, None
+        bus._transact("reboot", dxl_id, reboot)
+        ctx.count("reboots")
+        deadline = time.monotonic() + REBOOT_WAIT_S
+        while True:
+            _model, result, _error = bus._ph.ping(bus._port, dxl_id)
+            if result == bus._sdk.COMM_SUCCESS:
+                break
+            if time.monotonic() > deadline:
+                raise BusError(f"motor {dxl_id}: no answer {REBOOT_WAIT_S:g} s after its reboot")
+            time.sleep(REBOOT_POLL_S)
+        for name, value in (("Velocity_I_Gain", w.velocity_i_gain), ("Velocity_P_Gain", w.velocity_p_gain),
+                            ("Position_P_Gain", cfg["position_p_gain"])):
+            if value is not None:
+                bus._write(dxl_id, name, int(value))
+        present = bus.read_register(dxl_id, "Present_Position")
+        if before is not None and abs(present - before) > half_turn:
+            raise DeviceFault(f"motor {dxl_id}: position {present} after the reboot, {before} before "
+                              f"(multi-turn count lost?): re-home the winch")
+        bus._write(dxl_id, "Goal_Position", present)
+        bus._write(dxl_id, "Torque_Enable", 1)
+        held[k] = present
+        ctx.counters.pop(f"fault_id{dxl_id}", None)
+        ctx.log.warning("motor %d rebooted (hardware error 0x%02x cleared); holding at %d pulses (%+.1f mm)",
+                        dxl_id, faulted[dxl_id], present,
+                        0.0 if before is None else 1e3 * bus.m_per_tick * (present - before))
+    return held
 
 
 def _read_any(bus):

@@ -202,3 +202,30 @@ def test_ramp_and_trajectory_checks_alone():
     assert safety.trajectory_cause(ok, lim) is None
     assert "velocity nan" in safety.trajectory_cause([(1.0, None, [math.nan, 0.0], [0.0, 0.0])], lim)
     assert "acceleration 2 > limit 1 on axis 1" in safety.trajectory_cause([(2.0, None, [0.0, 0.0], [0.0, 2.0])], lim)
+
+
+def test_a_flagged_velocity_or_a_motor_fault_holds_a_law_that_needs_it(setup):
+    from types import SimpleNamespace
+
+    from services.control import _velocity_doubt, _winch_doubt
+    from stack import messages
+    r, ctl, X, l2 = setup
+    F = messages.VELOCITY_FLAGS
+    assert _velocity_doubt(F["bus_error"] | F["integrator_reset"]) is None
+    assert _velocity_doubt(F["bias_step"]) == "velocity flagged bias_step"
+    m = Measurements(X=X, Xdot=np.zeros(3), l2=l2)
+    ctl.arm()
+    ctl.start("ikc", 0.0, X, l2)                     # IKC does not use the velocity: it runs on
+    _, mode = ctl.tick(0.0, 0.01, m, fresh(), l2, doubts={"velocity": _velocity_doubt(F["bias_step"])})
+    assert mode == "position"
+    ctl.hold("operator")
+    ctl.arm()
+    ctl.start("dvs", 0.0, X, l2)
+    _, mode = ctl.tick(0.0, 0.01, m, fresh(), l2, doubts={"velocity": _velocity_doubt(F["bias_step"])})
+    assert mode == "hold" and ctl.hold_cause == "velocity flagged bias_step"
+    w = SimpleNamespace(error_bits=[0, 0x20, 0])
+    assert _winch_doubt(w, r) == f"winch motor {r.winch.ids[1]} hardware error 0x20"
+    ctl.arm()
+    ctl.start("ikc", 0.0, X, l2)
+    _, mode = ctl.tick(0.0, 0.01, m, fresh(), l2, doubts={"winch": _winch_doubt(w, r)})
+    assert mode == "hold" and "motor 2 hardware error" in ctl.hold_cause
