@@ -1,9 +1,11 @@
 """Figures computed in this process: vision per frame, control-law steps, simulator physics.
 
-- LED detection + pose per 640x480 frame (:func:`stack.vision.bench.run`): ROI tracker + IPPE_SQUARE
-  against SimpleBlobDetector + SOLVEPNP_ITERATIVE; centroid accuracy against the rendered truth
-  (:meth:`sim.render.LedFrameRenderer.led_pixels`).
-- AprilTag 36h11 detection + pose per VGA frame (same run of :func:`stack.vision.bench.run`).
+- LED detection + pose per 640x480 frame (:func:`stack.vision.bench.measure`): the tracker in tracking
+  mode (the camera service's per-frame path, which the targets are for) and with the full-frame search
+  forced, + IPPE_SQUARE, against SimpleBlobDetector + SOLVEPNP_ITERATIVE; centroid accuracy against the
+  rendered truth (:meth:`sim.render.LedFrameRenderer.led_pixels`) in both modes.
+- AprilTag 36h11 detection + pose per VGA frame (same run): tracking and re-acquisition against the
+  whole-frame search with default detector parameters; corner accuracy against the rendered truth.
 - Control law ``step`` per tick: DVS (begey2019) on configs/pisaro2.toml, 2.5D VS (zake2020) on
   configs/acrobot.toml; baseline: the IKC replay of the same robot (precomputed kinetostatic table,
   linear interpolation: the open-loop law both papers compare against), i.e. what closing the loop costs.
@@ -14,8 +16,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import math
 import time
 from pathlib import Path
@@ -60,29 +60,57 @@ def _centroid_errors(frames: int, noise: float = NOISE) -> tuple[list[float], li
 
 
 def vision(frames: int) -> list[dict]:
-    """LED pose per frame, centroid accuracy and AprilTag pose per frame."""
+    """LED pose per frame (tracking and full-frame search), centroid accuracy, AprilTag pose per frame."""
     from stack.vision import bench
 
-    with contextlib.redirect_stdout(io.StringIO()):
-        res = bench.run(frames=frames, noise=NOISE, led_side_m=LED_SIDE_M)
-    fast = res["led fast (ROI + IPPE_SQUARE)"]
-    base = res["led baseline (SimpleBlob + ITERATIVE)"]
-    tag = res["apriltag detect + pose (VGA)"]
+    m = bench.measure(frames=frames, noise=NOISE, led_side_m=LED_SIDE_M)
+    track, full, base = m["led_track"], m["led_full"], m["led_baseline"]
     fe, be = _centroid_errors(max(10, frames // 5))
     base_name = "SimpleBlobDetector + solvePnP ITERATIVE (stack.vision.leds.BaselineLedDetector)"
-    note = f"{frames} rendered 640x480 frames, noise {NOISE} grey levels, lens distortion (stack.vision.bench)"
+    modes = ", ".join(f"{k} {v}" for k, v in sorted(m["led_modes"].items()))
+    cond = (f"{frames} rendered 640x480 frames (4 LEDs, noise {NOISE} grey levels, lens distortion, about 0.55 px "
+            "of motion per frame); paths timed in blocks of 50 frames in turn (stack.vision.bench)")
+    track_note = (f"tracking mode (windows around the predicted LEDs; the path services/camera.py runs on every "
+                  f"frame at the 500 Hz of configs/pisaro2.toml, which the target is for); search modes: {modes}. Full-frame search: median "
+                  f"{full[0]:.0f} us, p99 {full[1]:.0f} us (vision.led_full_median). {cond}")
+    tag_track, tag_reacq, tag_base = m["tag_track"], m["tag_reacq"], m["tag_baseline"]
+    tmodes = ", ".join(f"{k} {v}" for k, v in sorted(m["tag_modes"].items()))
+    tag_cond = (f"{m['tag_frames']} rendered VGA frames, 80 mm tag 0.6 m away, about 10 px of motion per frame; "
+                f"ACROBOT frame period (60 Hz) {ACROBOT_FRAME_PERIOD_S * 1e6:.0f} us")
+    tag_base_name = ("whole frame at full resolution, default cv2.aruco parameters + SUBPIX "
+                     "(AprilTagDetector.detect, the former per-frame path)")
     return [
-        figure("vision.led_median", "LED detection + pose per 640x480 frame, median", fast[0], "us",
-               base_name, base[0], "<= 100", note),
-        figure("vision.led_p99", "LED detection + pose per 640x480 frame, p99", fast[1], "us",
-               base_name, base[1], "<= 250", note),
-        figure("vision.centroid_error", "LED centroid error vs rendered truth (median over frames of the "
-               "max over LEDs)", median(fe), "px", "SimpleBlobDetector centroids", median(be), "< 0.2",
+        figure("vision.led_median", "LED detection + pose per 640x480 frame, tracking mode, median", track[0], "us",
+               base_name, base[0], "<= 100", track_note),
+        figure("vision.led_p99", "LED detection + pose per 640x480 frame, tracking mode, p99", track[1], "us",
+               base_name, base[1], "<= 250", track_note),
+        figure("vision.led_full_median", "LED detection + pose per 640x480 frame, full-frame search (re-acquisition), "
+               "median", full[0], "us", base_name, base[0], None,
+               f"tracking state reset before every frame: the path taken only when tracking fails; p99 "
+               f"{full[1]:.0f} us (baseline p99 {base[1]:.0f} us). {cond}"),
+        figure("vision.centroid_error", "LED centroid error vs rendered truth, full-frame search (median over frames "
+               "of the max over LEDs)", median(fe), "px", "SimpleBlobDetector centroids", median(be), "< 0.2",
                f"{len(fe)} frames at random poses, full-frame search each; "
                f"worst frame {max(fe, default=math.nan):.3f} px"),
-        figure("vision.apriltag_median", "AprilTag 36h11 detection + pose per VGA frame, median", tag[0], "us",
-               "ACROBOT frame period (60 Hz camera): ratio = headroom", ACROBOT_FRAME_PERIOD_S * 1e6,
-               "<= 1500", f"p99 {tag[1]:.0f} us; {max(20, frames // 5)} rendered frames"),
+        figure("vision.centroid_error_track", "LED centroid error vs rendered truth, tracking mode (median over frames "
+               "of the max over LEDs)", median(m["led_err_track"]), "px", "SimpleBlobDetector centroids, same frames",
+               median(m["led_err_baseline"]), "< 0.2",
+               f"{len(m['led_err_track'])} frames of the timed path; worst frame "
+               f"{max(m['led_err_track'], default=math.nan):.3f} px"),
+        figure("vision.apriltag_median", "AprilTag 36h11 detection + pose per VGA frame, tracking (find), median",
+               tag_track[0], "us", tag_base_name, tag_base[0], "<= 1500",
+               f"AprilTagDetector.find following the tag (region around the last corners; the camera service's "
+               f"call); search modes: {tmodes}; p99 {tag_track[1]:.0f} us (baseline {tag_base[1]:.0f} us); "
+               f"re-acquisition {tag_reacq[0]:.0f} us (vision.apriltag_reacq_median). {tag_cond}"),
+        figure("vision.apriltag_reacq_median", "AprilTag detection + pose per VGA frame, re-acquisition "
+               "(half-resolution search + full-resolution region), median", tag_reacq[0], "us", tag_base_name,
+               tag_base[0], None, f"tracking state reset before every frame; p99 {tag_reacq[1]:.0f} us. {tag_cond}"),
+        figure("vision.apriltag_corner_error", "AprilTag corner error vs rendered truth, tracking (median over frames "
+               "of the max over corners)", median(m["tag_err_track"]), "px", tag_base_name + ", same frames",
+               median(m["tag_err_baseline"]), "< 0.5",
+               f"{len(m['tag_err_track'])} frames found of {m['tag_frames']}; worst frame "
+               f"{max(m['tag_err_track'], default=math.nan):.3f} px (baseline "
+               f"{max(m['tag_err_baseline'], default=math.nan):.3f} px)"),
     ]
 
 

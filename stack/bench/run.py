@@ -30,7 +30,9 @@ TOPICS = ("vision", "control", "physics", "frames", "messages", "winch", "loops"
 """Topics in the order they run; ``stack`` (a running sim stack) only without ``--quick``."""
 
 QUICK_KEYS = (
-    "vision.led_median", "vision.led_p99", "vision.centroid_error", "vision.apriltag_median",
+    "vision.led_median", "vision.led_p99", "vision.led_full_median", "vision.centroid_error",
+    "vision.centroid_error_track", "vision.apriltag_median", "vision.apriltag_reacq_median",
+    "vision.apriltag_corner_error",
     "control.dvs_median", "control.vs25d_median", "physics.pisaro2_rtf", "physics.acrobot_rtf",
     "frames.ring_median", "frames.ring_p99", "frames.copies", "messages.control_median",
     "messages.control_p99", "winch.cycle_median_wire_off", "winch.cycle_median_wire_on",

@@ -99,6 +99,16 @@ class LedPoseEstimator:
         ``"ippe_square"``: ``cv2.undistortPoints`` then ``cv2.solvePnP(SOLVEPNP_IPPE_SQUARE)`` on
         normalised coordinates (the fast path). ``"iterative"``: ``cv2.solvePnP(SOLVEPNP_ITERATIVE)``
         with K and distortion (the benchmark baseline).
+
+    Notes
+    -----
+    Solver cost on the 4 LED points on the project's 2-core machine (medians, same exact-point
+    accuracy): ``SOLVEPNP_IPPE_SQUARE`` on normalised points about 10 us (+ 1.4 us for
+    ``undistortPoints``), with K and distortion passed instead about 12 us, ``SOLVEPNP_IPPE`` about
+    22 us, ``SOLVEPNP_ITERATIVE`` warm-started from the previous pose (``useExtrinsicGuess``) about
+    25 us, ``SOLVEPNP_ITERATIVE`` cold about 60 us. IPPE_SQUARE is closed-form, so a warm start has
+    nothing to gain, and one 6-DOF Gauss-Newton step in plain Python floats (4 residual pairs, a 6x6
+    normal system solved by Cholesky) took about 30 us, three times the whole IPPE_SQUARE call.
     """
 
     def __init__(self, camera: CameraModel, led_side_m: float, method: str = "ippe_square"):
@@ -113,6 +123,7 @@ class LedPoseEstimator:
         self.method = method
         self._flag = cv2.SOLVEPNP_IPPE_SQUARE if method == "ippe_square" else cv2.SOLVEPNP_ITERATIVE
         self._obj = square_object_points(led_side_m)
+        self._ippe_idx = np.array(IPPE_ORDER, dtype=np.intp)
         loc = led_points_local(led_side_m)
         self._obj_model = np.zeros((4, 3))
         self._obj_model[:, :2] = loc
@@ -139,17 +150,15 @@ class LedPoseEstimator:
         import cv2
 
         pts = np.asarray(points_px, dtype=np.float64).reshape(4, 2)
-        if not math.isfinite(float(pts.sum())):
+        if not cv2.checkRange(pts)[0]:                    # False on NaN or infinity
             raise NonFiniteInput("LED centroids must be finite")
         if self.method == "ippe_square":
             # IPPE's square frame has the axes of L: only the point order changes.
-            img = np.ascontiguousarray(pts[IPPE_ORDER, :]).reshape(4, 1, 2)
-            norm = cv2.undistortPoints(img, self._K, self._dist)
+            norm = cv2.undistortPoints(pts[self._ippe_idx], self._K, self._dist)
             ok, rvec, tvec = cv2.solvePnP(self._obj, norm, self._eye, None, flags=self._flag)
         else:
-            img = pts.reshape(4, 1, 2)
-            ok, rvec, tvec = cv2.solvePnP(self._obj_model, img, self._K, self._dist, flags=self._flag)
-        if not ok or not math.isfinite(float(rvec.sum() + tvec.sum())):
+            ok, rvec, tvec = cv2.solvePnP(self._obj_model, pts, self._K, self._dist, flags=self._flag)
+        if not ok or not (cv2.checkRange(rvec)[0] and cv2.checkRange(tvec)[0]):
             raise NonFiniteInput("solvePnP found no finite pose")
         R_cl = cv2.Rodrigues(rvec)[0]
         t_cl = tvec.reshape(3)
@@ -160,6 +169,7 @@ class LedPoseEstimator:
         R_cl, t_cl = self.solve_camera(points_px)
         R_wl = self._R_wc @ R_cl
         t_wl = self._R_wc @ t_cl + self._t_wc
-        theta = math.atan2(R_wl[2, 0] - R_wl[0, 1], R_wl[0, 0] + R_wl[2, 1])
+        (r00, r01, _), _, (r20, r21, _) = R_wl.tolist()
+        theta = math.atan2(r20 - r01, r00 + r21)
         X = np.array([t_wl[0], t_wl[2], theta])
         return PlanarPose(X=X, R_wl=R_wl, t_wl=t_wl, R_cl=R_cl, t_cl=t_cl)
