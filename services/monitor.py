@@ -29,10 +29,12 @@ Recording format (MCAP, the ``record`` extra): one channel per key, message enco
 ``jsonschema`` schema per message type (named like the stack's schema, e.g. ``Pose``; see
 :func:`json_schema`), so Foxglove opens the file as is. Payloads are decoded and validated from msgpack,
 then written as JSON; ``bytes`` fields (inline images) become base64 strings; absent optional fields are
-left out. ``log_time`` is the reception time, ``publish_time`` the message's ``stamp_ns``, ``sequence``
-its ``seq`` modulo 2**32. Chunks (zstd) are closed and flushed every :data:`FLUSH_S`, so a recorder killed
-by SIGKILL leaves a file readable up to its last complete chunk (:func:`read_mcap` reads such files);
-SIGINT/SIGTERM end the file cleanly (summary, index, footer).
+left out. ``log_time`` is the reception time (when the sample leaves the recorder's receive channel),
+``publish_time`` the message's ``stamp_ns``, ``sequence`` its ``seq`` modulo 2**32. Chunks (zstd) are
+closed and flushed every :data:`FLUSH_S`, so a recorder killed by SIGKILL leaves a file readable up to its
+last complete chunk (:func:`read_mcap` reads such files); SIGINT/SIGTERM end the file cleanly (summary,
+index, footer). The recorder never drops a sample itself (see :func:`cmd_record`); its summary counts the
+gaps in each key's sequence numbers (messages lost upstream, by the publisher's congestion control).
 """
 
 from __future__ import annotations
@@ -61,6 +63,18 @@ __all__ = ["FLUSH_S", "schema_for_key", "resolve_key", "to_jsonable", "json_sche
 
 FLUSH_S = 0.5
 """Period at which the recorder closes its chunk and flushes the file, s."""
+
+RECORD_QUEUE = 200_000
+"""Capacity of the recorder's receive channel (a zenoh FIFO channel), samples: about a minute of the
+whole PiSaRo2 stack (~3500 messages/s at its nominal rates with the lazy diagnostics on), a few tens of
+MB at most; full, it blocks zenoh's receive thread instead of dropping."""
+
+POLL_S = 0.005
+"""Period at which the recorder drains its receive channel when it found it empty, s (log_time is taken
+when a sample leaves the channel: at most about this late while the recorder keeps up)."""
+
+RECORD_BATCH = 2000
+"""Most samples the recorder writes between two checks of the flush deadline."""
 
 LINGER_S = 0.3
 """Time a publishing command keeps its session open after the last put, s (queues drain)."""
@@ -549,22 +563,121 @@ def cmd_status(session, robot, args, stop) -> int:
 # --------------------------------------------------------------------------------------------------
 
 
+class _RecordWriter:
+    """Turns zenoh samples into MCAP messages (one channel per key, JSON, see the module docstring).
+
+    Runs on the recorder's main thread only (never on zenoh's): the per-key state (schema, channel,
+    last sequence number) is plain dicts.
+    """
+
+    def __init__(self, writer, robot: str):
+        import msgpack
+        import zenoh
+        self._unpack = msgpack.unpackb
+        self._put = zenoh.SampleKind.PUT
+        self.writer = writer
+        self.robot = robot
+        self.schema_ids: dict[str, int] = {}
+        self.keys: dict[str, tuple[messages.Schema | None, int | None]] = {}   # key -> (schema, channel)
+        self.counts: dict[str, int] = {}
+        self.malformed = 0
+        self.malformed_by_key: dict[str, int] = {}
+        self.last_error = ""
+        self.last_seq: dict[str, int] = {}
+        self.gaps: dict[str, int] = {}          # messages missing between consecutive seqs, per key
+        self.restarts: dict[str, int] = {}      # seq went backwards (a publisher restarted)
+        self._bytes_fields: dict[str, set[str]] = {}
+        self._json = json.JSONEncoder(check_circular=False, separators=(",", ":")).encode
+
+    def _channel(self, key: str, schema: messages.Schema | None) -> int:
+        sid = 0
+        if schema is not None:
+            sid = self.schema_ids.get(schema.name, 0)
+            if not sid:
+                sid = self.schema_ids[schema.name] = self.writer.register_schema(
+                    schema.name, "jsonschema", json.dumps(json_schema(schema)).encode())
+        return self.writer.register_channel(key, "json", sid)
+
+    def add(self, sample, recv_ns: int) -> None:
+        """Decode, validate and write one sample received at ``recv_ns`` (wall-clock ns)."""
+        if sample.kind != self._put:
+            return
+        key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        entry = self.keys.get(key)
+        if entry is None:
+            schema = schema_for_key(self.robot, key) or schema_for_encoding(str(sample.encoding))
+            entry = self.keys[key] = (schema, None)
+        schema, ch = entry
+        if schema is not None:
+            try:
+                msg = messages.decode(schema, payload)
+            except MessageError as exc:
+                self._bad(key, str(exc))
+                return
+            # JSON from the (validated) msgpack map itself: the same data as to_jsonable(msg) without
+            # the numpy round trip, which costs as much as the decoding
+            raw = self._unpack(payload, raw=False, use_list=True, strict_map_key=True)
+            b64 = self._bytes_fields.get(schema.name)
+            if b64 is None:
+                b64 = self._bytes_fields[schema.name] = {f.name for f in schema.fields if f.kind == "bytes"}
+            if b64:
+                text = self._json({k: base64.b64encode(v).decode() if k in b64 else v
+                                   for k, v in raw.items() if v is not None})
+            else:
+                text = self._json({k: v for k, v in raw.items() if v is not None})
+            seq, stamp = msg.seq, msg.stamp_ns
+            last = self.last_seq.get(key)
+            if last is not None:
+                if seq > last + 1:
+                    self.gaps[key] = self.gaps.get(key, 0) + seq - last - 1
+                elif seq <= last:
+                    self.restarts[key] = self.restarts.get(key, 0) + 1
+            self.last_seq[key] = seq
+        else:   # a key outside the stack's schemas: plain msgpack as schemaless JSON
+            try:
+                data = _plain(self._unpack(payload, raw=False))
+                text = json.dumps(data)
+            except Exception as exc:
+                self._bad(key, f"not msgpack/JSON: {type(exc).__name__}")
+                return
+            seq, stamp = self.counts.get(key, 0), recv_ns
+        if ch is None:
+            ch = self._channel(key, schema)
+            self.keys[key] = (schema, ch)
+        self.writer.add_message(ch, log_time=recv_ns, data=text.encode(), publish_time=stamp,
+                                sequence=seq % 2**32)
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+    def _bad(self, key: str, why: str) -> None:
+        self.malformed += 1
+        self.malformed_by_key[key] = self.malformed_by_key.get(key, 0) + 1
+        self.last_error = f"{key}: {why}"
+
+
 def cmd_record(session, robot, args, stop) -> int:
-    """Record every key of the robot into an MCAP file (see the module docstring)."""
+    """Record every key of the robot into an MCAP file (see the module docstring).
+
+    Zenoh's receive thread only pushes samples into a bounded FIFO channel (:data:`RECORD_QUEUE`, no
+    Python, no GIL); the main thread drains it every :data:`POLL_S`, decodes, encodes JSON and writes,
+    and closes a chunk every :data:`FLUSH_S`. A full channel blocks zenoh's receive thread (TCP back
+    pressure: the publisher's own congestion control decides), the recorder itself never drops. Gaps in
+    a key's sequence numbers (messages lost upstream of the recorder: publisher congestion drops) are
+    counted per key and reported in the summary (``lost``, ``gaps``).
+
+    The summary line (a JSON object with ``--json``): ``file``, ``messages``, ``keys`` (messages written
+    per key), ``malformed`` (rejected payloads, not written), ``lost`` and ``gaps`` (sequence gaps, total
+    and per key), ``restarts`` (a key's seq went backwards), ``max_batch`` (most samples drained at once,
+    at most :data:`RECORD_BATCH`), ``max_backlog_s`` (the worst age of the oldest sample waiting in the
+    channel: its reception minus its zenoh publication timestamp, s: how far behind the recorder fell),
+    ``wall_s`` and ``cpu_s`` (the recorder's CPU time, s). On SIGINT/SIGTERM or at ``--duration`` the
+    subscriber is undeclared first, then the backlog is written: the file ends at the stop.
+    """
     try:
         from mcap.writer import CompressionType, Writer
     except ImportError as exc:
         raise ConfigError("<python>", "mcap", "the 'record' extra (mcap)") from exc
-    import msgpack
-
-    q: queue.Queue = queue.Queue(maxsize=100_000)
-    dropped = [0]
-
-    def on(key, payload, recv_ns, msg, encoding):
-        try:
-            q.put_nowait((key, payload, recv_ns, msg))
-        except queue.Full:
-            dropped[0] += 1
+    import zenoh
 
     path = Path(args.file)
     f = open(path, "wb")
@@ -572,61 +685,59 @@ def cmd_record(session, robot, args, stop) -> int:
     writer.start(profile="", library="cdpr-stack monitor")
     writer.add_metadata("cdpr", {"robot": robot, "source": messages.everything(robot),
                                  "start_ns": str(time.time_ns())})
-    schema_ids: dict[str, int] = {}
-    channels: dict[str, int] = {}
-    counts: dict[str, int] = {}
-    undecodable = [0]
-
-    def write(key, payload, recv_ns, msg):
-        if msg is not None:
-            name = msg.schema.name
-            if name not in schema_ids:
-                schema_ids[name] = writer.register_schema(
-                    name, "jsonschema", json.dumps(json_schema(msg.schema)).encode())
-            data = to_jsonable(msg)
-            sid, seq, stamp = schema_ids[name], msg.seq, msg.stamp_ns
-        else:   # a key outside the stack's schemas: plain msgpack as schemaless JSON
-            try:
-                data = _plain(msgpack.unpackb(payload, raw=False))
-                json.dumps(data)
-            except Exception:
-                undecodable[0] += 1
-                return
-            sid, seq, stamp = 0, counts.get(key, 0), recv_ns
-        if key not in channels:
-            channels[key] = writer.register_channel(key, "json", sid)
-        writer.add_message(channels[key], log_time=recv_ns, data=json.dumps(data).encode(),
-                           publish_time=int(stamp), sequence=int(seq) % 2**32)
-        counts[key] = counts.get(key, 0) + 1
-
-    intake = Intake(session, robot, messages.everything(robot), on)
+    rec = _RecordWriter(writer, robot)
+    sub = session.declare_subscriber(messages.everything(robot), zenoh.handlers.FifoChannel(RECORD_QUEUE))
+    channel = sub.handler             # outlives the subscriber: what it received before the stop
     print(f"recording {messages.everything(robot)} to {path}", flush=True)
-    t_end = time.monotonic() + args.duration if args.duration else math.inf
-    next_flush = time.monotonic() + FLUSH_S
+    t0, cpu0 = time.monotonic(), time.process_time()
+    t_end = t0 + args.duration if args.duration else math.inf
+    next_flush = t0 + FLUSH_S
+    most, backlog_ns = 0, 0
+
+    def drain(limit: int) -> int:
+        nonlocal backlog_ns
+        n = 0
+        while n < limit:
+            try:
+                sample = channel.try_recv()
+            except zenoh.ZError:    # empty and closed (after the undeclare)
+                break
+            if sample is None:
+                break
+            now = time.time_ns()
+            if n == 0 and sample.timestamp is not None:   # the oldest sample waiting: the backlog
+                backlog_ns = max(backlog_ns, now - sample.timestamp.get_time_as_ntp64().as_nanos())
+            rec.add(sample, now)
+            n += 1
+        return n
+
     try:
         while not stop.is_set() and time.monotonic() < t_end:
-            try:
-                item = q.get(timeout=0.05)
-            except queue.Empty:
-                item = None
-            if item is not None:
-                write(*item)
-            if time.monotonic() >= next_flush:
+            n = drain(RECORD_BATCH)
+            most = max(most, n)
+            now = time.monotonic()
+            if now >= next_flush:
                 writer.flush()
-                next_flush += FLUSH_S
+                next_flush = max(next_flush + FLUSH_S, now)
+            if n < RECORD_BATCH:
+                stop.wait(POLL_S)
     finally:
-        intake.close()
-        while True:
-            try:
-                write(*q.get_nowait())
-            except queue.Empty:
-                break
+        try:
+            sub.undeclare()
+        except Exception:
+            pass
+        drain(RECORD_QUEUE)   # the backlog received until the stop, nothing after it
         writer.finish()
         f.close()
-    summary = {"file": str(path), "messages": sum(counts.values()), "keys": counts,
-               "malformed": intake.malformed + undecodable[0], "dropped": dropped[0]}
-    _print(summary, args.json, f"recorded {summary['messages']} messages on {len(counts)} keys to {path}"
-           f" (malformed {summary['malformed']}, dropped {dropped[0]})")
+    summary = {"file": str(path), "messages": sum(rec.counts.values()), "keys": rec.counts,
+               "malformed": rec.malformed, "lost": sum(rec.gaps.values()), "gaps": rec.gaps,
+               "restarts": rec.restarts, "max_batch": most, "max_backlog_s": round(backlog_ns * 1e-9, 3),
+               "wall_s": round(time.monotonic() - t0, 3),
+               "cpu_s": round(time.process_time() - cpu0, 3)}
+    if rec.malformed:
+        print(f"malformed messages: {rec.malformed} ({rec.last_error})", file=sys.stderr, flush=True)
+    _print(summary, args.json, f"recorded {summary['messages']} messages on {len(rec.counts)} keys to {path}"
+           f" (malformed {rec.malformed}, lost upstream {summary['lost']}: {rec.gaps or 'none'})")
     return 0
 
 
