@@ -11,13 +11,11 @@ simulator service wraps it (and the device emulators) and paces it to wall-clock
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from stack.cable import tension
 
-__all__ = ["CablePlant"]
+__all__ = ["CablePlant", "KinematicPlant"]
 
 
 class CablePlant:
@@ -111,6 +109,14 @@ class KinematicPlant:
     ``p v_p = A_p^+ l_dot`` (A_p: cable rates from the platform twist in the platform frame, of the TRUE
     robot), integrated by the exponential map of eq. (33). The winches track their length goals as a
     first-order lag of time constant ``tau_s`` with a speed limit (a low-level controller's time response).
+
+    :meth:`step` works in the platform frame: with ``l_p,i = R^T (a_i - t) - b_i`` and
+    ``u_p,i = l_p,i / |l_p,i|``, ``A_p = -[u_p,i^T, (b_i x u_p,i)^T]`` (= J R_b with R_b = diag(R, R),
+    one einsum with the constant ``[I; [b_i]x]``), and the least-squares twist comes from the normal
+    equations, ``v_p = (A_p^T A_p)^-1 A_p^T l_dot``, equal to ``A_p^+ l_dot`` when A_p has full column rank
+    (a pose inside the workspace; a singular system falls back to the pseudo-inverse). The unit vectors
+    of the lengths computed at the end of a step serve the next one. :meth:`step_reference` is the
+    pseudo-inverse path through the pose vector, kept for checks.
     """
 
     def __init__(self, robot, X0, dt: float = 1e-3, tau_s: float = 0.0, vmax: float | None = None):
@@ -124,6 +130,15 @@ class KinematicPlant:
         self.l = robot.cable_lengths(self.X)
         self.goal = self.l.copy()
         self.t = 0.0
+        self._A = np.asarray(robot.exit_points, float)
+        self._B = np.asarray(robot.anchor_points, float)
+        n = self._A.shape[0]
+        G = np.zeros((n, 6, 3))                              # A_p,i = -G_i u_p,i, G_i = [I; [b_i]x]
+        G[:, :3, :] = np.eye(3)
+        for i, b in enumerate(self._B):
+            G[i, 3:, :] = geo.skew(b)
+        self._G = -G
+        self._at = None                                      # (T, u_p) of the last length computation
 
     @property
     def X(self) -> np.ndarray:
@@ -135,14 +150,44 @@ class KinematicPlant:
             raise ValueError(f"cable length goal must be {self.l.shape} finite values")
         self.goal = g.copy()
 
+    def _cable_rates(self) -> np.ndarray:
+        err = self.goal - self.l
+        l_dot = err / self.dt if self.tau_s <= 0.0 else err / max(self.tau_s, self.dt)
+        peak = float(np.max(np.abs(l_dot)))
+        if peak > self.vmax:
+            l_dot *= self.vmax / peak
+        return l_dot
+
+    def _platform_cables(self, T) -> tuple[np.ndarray, np.ndarray]:
+        """Unit vectors u_p (n, 3) in the platform frame and lengths l1 (n,) at the pose matrix T."""
+        Lp = (self._A - T[:3, 3]) @ T[:3, :3] - self._B
+        l1 = np.sqrt(np.einsum("ij,ij->i", Lp, Lp))
+        return Lp / l1[:, None], l1
+
     def step(self, n: int = 1) -> None:
+        """Advance n steps of dt (normal equations in the platform frame; see the class docstring)."""
         geo = self._geo
         for _ in range(n):
-            err = self.goal - self.l
-            l_dot = err / self.dt if self.tau_s <= 0.0 else err / max(self.tau_s, self.dt)
-            peak = float(np.max(np.abs(l_dot)))
-            if peak > self.vmax:
-                l_dot *= self.vmax / peak
+            l_dot = self._cable_rates()
+            T = self.T
+            at = self._at
+            u_p = at[1] if at is not None and at[0] is T else self._platform_cables(T)[0]
+            A_p = np.einsum("nkj,nj->nk", self._G, u_p)
+            At = A_p.T
+            try:
+                v_p = np.linalg.solve(At @ A_p, At @ l_dot)
+            except np.linalg.LinAlgError:
+                v_p = np.linalg.pinv(A_p) @ l_dot
+            T = T @ geo.se3_exp(v_p, self.dt)
+            u_p, self.l = self._platform_cables(T)
+            self.T, self._at = T, (T, u_p)
+            self.t += self.dt
+
+    def step_reference(self, n: int = 1) -> None:
+        """Advance n steps of dt with the pseudo-inverse of A_p (through the pose vector X)."""
+        geo = self._geo
+        for _ in range(n):
+            l_dot = self._cable_rates()
             X = self.X
             R = self.T[:3, :3]
             Rb = np.zeros((6, 6))

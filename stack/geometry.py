@@ -110,15 +110,18 @@ def axis_angle_matrix(axis, angle: float) -> np.ndarray:
 def theta_u(R) -> np.ndarray:
     """Axis-angle vector ``theta * u`` of a rotation matrix (theta in [0, pi])."""
     R = np.asarray(R, dtype=float)
-    c = max(-1.0, min(1.0, 0.5 * (np.trace(R) - 1.0)))
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    c = max(-1.0, min(1.0, 0.5 * (r00 + r11 + r22 - 1.0)))
     theta = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    w0, w1, w2 = r21 - r12, r02 - r20, r10 - r01
     s = math.sin(theta)
     if s > 1e-6:
-        return theta / (2.0 * s) * w
+        k = theta / (2.0 * s)
+        return np.array([k * w0, k * w1, k * w2])
     if theta < 1e-3:  # small angle: theta u ~ vee(R - R^T)/2
-        return 0.5 * w
+        return np.array([0.5 * w0, 0.5 * w1, 0.5 * w2])
     # theta close to pi: axis from the symmetric part
+    w = np.array([w0, w1, w2])
     M = 0.5 * (R + np.eye(3))
     i = int(np.argmax(np.diag(M)))
     u = M[:, i] / math.sqrt(max(M[i, i], 1e-15))
@@ -157,8 +160,41 @@ def inv_homogeneous(T) -> np.ndarray:
 def se3_exp(v, dt: float) -> np.ndarray:
     """``exp([v] dt)`` for a twist ``v = (v, w)`` expressed in the moving frame (zake2020 eq. 33).
 
-    ``T_{i+1} = T_i @ se3_exp(v, dt)`` integrates a constant body-frame twist over ``dt``.
+    ``T_{i+1} = T_i @ se3_exp(v, dt)`` integrates a constant body-frame twist over ``dt``. With
+    ``K = [w dt]x`` and ``th = |w dt|``: ``R = I + A K + B K^2``, ``V = I + B K + C K^2``,
+    ``A = sin(th) / th``, ``B = (1 - cos(th)) / th^2``, ``C = (1 - A) / th^2`` (first order below
+    th = 1e-9), ``T = [R, V v dt; 0, 1]``. Computed on floats (a 6-vector: numpy per-call overhead
+    would dominate).
     """
+    vx, vy, vz, wx, wy, wz = np.asarray(v, dtype=float).tolist()
+    dt = float(dt)
+    px, py, pz = vx * dt, vy * dt, vz * dt
+    wx, wy, wz = wx * dt, wy * dt, wz * dt
+    th = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if th < 1e-9:
+        ra, rb, va, vb = 1.0, 0.0, 0.5, 0.0
+    else:
+        A = math.sin(th) / th
+        B = (1.0 - math.cos(th)) / th**2
+        ra, rb, va, vb = A, B, B, (1.0 - A) / th**2
+    # K^2 = w w^T - |w|^2 I, its entries as (K @ K) sums them
+    k00, k11, k22 = -wz * wz - wy * wy, -wz * wz - wx * wx, -wy * wy - wx * wx
+    k01, k02, k12 = wy * wx, wz * wx, wz * wy
+    R = ((1.0 + rb * k00, -ra * wz + rb * k01, ra * wy + rb * k02),
+         (ra * wz + rb * k01, 1.0 + rb * k11, -ra * wx + rb * k12),
+         (-ra * wy + rb * k02, ra * wx + rb * k12, 1.0 + rb * k22))
+    V = ((1.0 + vb * k00, -va * wz + vb * k01, va * wy + vb * k02),
+         (va * wz + vb * k01, 1.0 + vb * k11, -va * wx + vb * k12),
+         (-va * wy + vb * k02, va * wx + vb * k12, 1.0 + vb * k22))
+    t = [r0 * px + r1 * py + r2 * pz for r0, r1, r2 in V]
+    return np.array([[R[0][0], R[0][1], R[0][2], t[0]],
+                     [R[1][0], R[1][1], R[1][2], t[1]],
+                     [R[2][0], R[2][1], R[2][2], t[2]],
+                     [0.0, 0.0, 0.0, 1.0]])
+
+
+def _se3_exp_reference(v, dt: float) -> np.ndarray:
+    """:func:`se3_exp` on numpy arrays (the same formulas), kept for checks."""
     v = np.asarray(v, dtype=float)
     rho, w = v[:3] * dt, v[3:] * dt
     th = float(np.linalg.norm(w))

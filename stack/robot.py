@@ -150,7 +150,12 @@ class Robot:
         if self.planar:
             m = rb[:, 0] * u[:, 1] - rb[:, 1] * u[:, 0]
             return -np.column_stack([u, m])
-        return -np.hstack([u, np.cross(rb, u)])
+        J = np.empty((u.shape[0], 6))                 # -[u, rb x u], the cross product written out
+        np.negative(u, out=J[:, :3])
+        J[:, 3] = rb[:, 2] * u[:, 1] - rb[:, 1] * u[:, 2]
+        J[:, 4] = rb[:, 0] * u[:, 2] - rb[:, 2] * u[:, 0]
+        J[:, 5] = rb[:, 1] * u[:, 0] - rb[:, 0] * u[:, 1]
+        return J
 
     def s_prime(self, X) -> np.ndarray:
         """S' of eq. (7): ``[v; omega] = S' X_dot``."""

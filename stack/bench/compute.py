@@ -125,6 +125,13 @@ def _time_steps(law, measure, n: int, dt: float) -> list[float]:
     return out
 
 
+class _Reference:
+    """A law whose ``step`` is its numpy reference path (``step_reference``), for the notes."""
+
+    def __init__(self, law):
+        self.step = law.step_reference
+
+
 class _Still:
     """Trajectory standing at one pose (for the IKC baseline of the 2.5D VS)."""
 
@@ -163,6 +170,8 @@ def control_laws(steps: int) -> list[dict]:
         dvs.step(k * dt, m_dvs(k))
     dvs.reset()
     t_dvs = _time_steps(dvs, m_dvs, steps, dt)
+    dvs.reset()
+    t_dvs_ref = _time_steps(_Reference(dvs), m_dvs, steps, dt)
     ikc = IKC(p, sq, duration=sq.start_s + sq.duration + 1.0)
     t_ikc = _time_steps(ikc, lambda k: Measurements(), steps, dt)
 
@@ -189,7 +198,8 @@ def control_laws(steps: int) -> list[dict]:
         figure("control.dvs_median", "DVS step per tick (configs/pisaro2.toml, 21 cm square), median",
                median(t_dvs) * 1e6, "us", base, median(t_ikc) * 1e6, "<= 100",
                f"{steps} ticks; p99 {p99(t_dvs) * 1e6:.0f} us; ratio < 1: closing the loop costs more "
-               "than replaying a table"),
+               f"than replaying a table; numpy reference path (DVS.step_reference) median "
+               f"{median(t_dvs_ref) * 1e6:.0f} us, p99 {p99(t_dvs_ref) * 1e6:.0f} us"),
         figure("control.vs25d_median", "2.5D VS step per tick (configs/acrobot.toml), median",
                median(t_vs) * 1e6, "us", base, median(t_ikc_a) * 1e6, "<= 200",
                f"{steps} ticks; p99 {p99(t_vs) * 1e6:.0f} us"),
@@ -208,20 +218,22 @@ def physics(steps: int, repeat: int) -> list[dict]:
     a = robot_mod.load(CONFIGS / "acrobot.toml")
     Xa = acrobot_setup(a)[4]
 
-    def best(make, n):
+    def best(make, n, method="step"):
         b = math.inf
         for _ in range(repeat):
             plant = make()
+            step = getattr(plant, method)
             g0 = np.array(plant.goal, float)
             t0 = time.perf_counter()
             for k in range(n):
                 if k % 10 == 0:
                     plant.set_goal(g0 + 1e-3 * math.sin(2 * math.pi * k * 1e-3))
-                plant.step()
+                step()
             b = min(b, (time.perf_counter() - t0) / n)
         return b
 
     kin = best(lambda: KinematicPlant(a, Xa, dt=1e-3), steps)
+    kin_ref = best(lambda: KinematicPlant(a, Xa, dt=1e-3), max(50, steps // 3), "step_reference")
     cab = best(lambda: CablePlant(a, 1e-3, X0=Xa), max(50, steps // 10))
     return [
         figure("physics.pisaro2_rtf", "PiSaRo2 PlanarCablePlant (XM430 drives) real-time factor at 1 kHz",
@@ -229,5 +241,7 @@ def physics(steps: int, repeat: int) -> list[dict]:
                1e-3 / res["cableplant_loop"], ">= 30",
                f"sim.plant_bench.measure, {steps} steps, best of {repeat}"),
         figure("physics.acrobot_rtf", "ACROBOT KinematicPlant real-time factor at 1 kHz", 1e-3 / kin, "x",
-               "sim.physics.CablePlant on ACROBOT", 1e-3 / cab, ">= 10", f"{steps} steps, best of {repeat}"),
+               "sim.physics.CablePlant on ACROBOT", 1e-3 / cab, ">= 10",
+               f"{steps} steps, best of {repeat}; pseudo-inverse reference step "
+               f"(KinematicPlant.step_reference): {1e-3 / kin_ref:.1f}x"),
     ]

@@ -20,7 +20,6 @@ import traceback
 from pathlib import Path
 
 from . import compute, ipc, loops, system
-from .figures import figure
 
 __all__ = ["main", "add_arguments", "run_cli", "run", "TOPICS", "QUICK_KEYS"]
 

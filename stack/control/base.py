@@ -72,7 +72,7 @@ def require(name: str, value, shape: tuple | None = None) -> np.ndarray:
     a = np.asarray(value, dtype=float)
     if shape is not None and a.shape != shape:
         raise NonFiniteInput(f"{name} must have shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise NonFiniteInput(f"{name} contains NaN or infinity: {a}")
     return a
 
@@ -80,6 +80,6 @@ def require(name: str, value, shape: tuple | None = None) -> np.ndarray:
 def checked_command(cmd: Command) -> Command:
     """Guard: a command with a non-finite goal is a bug; refuse to emit it."""
     arrays = [cmd.l2_goal] + [a for a in (cmd.l_dot, cmd.tau) if a is not None]
-    if not all(np.all(np.isfinite(a)) for a in arrays):
+    if not all(np.isfinite(a).all() for a in arrays):
         raise NonFiniteInput(f"control law produced a non-finite command: {cmd}")
     return cmd

@@ -15,6 +15,12 @@ block Present Current .. Present Position (addresses 126..135), plus a Read of H
 of a motor whose status packet carries the alert bit. Register addresses and sizes come from
 `stack.devices.xm430`, shared with the emulator in ``sim.dynamixel``.
 
+Status packets are awaited on the port's file descriptor (``poll``), not by busy-polling or by
+sleeping a computed wire time: the driver wakes when the reply bytes arrive, so a real bus at the
+configured baud (where the replies take their wire time) is read as soon as the bytes are there and a
+device that answers faster is not slowed down. The bound is the SDK's own packet timeout
+(``PortHandler.setPacketTimeout``: wire time of the expected bytes + 2 USB latency timers + 2 ms).
+
 Failed transactions (timeout, corrupt status packet, instruction CRC error reported by the device)
 are retried by one helper, `WinchBus._transact`; after ``retries`` retries it raises
 `stack.errors.BusError`. Protocol errors (Data Range, Access, ...) and wrong models raise
@@ -26,6 +32,7 @@ References: ROBOTIS e-Manual XM430-W210 and Protocol 2.0; begey2019 eq. (16).
 from __future__ import annotations
 
 import math
+import select
 import time
 from dataclasses import dataclass, field as dc_field
 from typing import Callable, Sequence
@@ -130,6 +137,76 @@ class BusCounters:
         return out
 
 
+def _waiting_port_handler(sdk, port_name: str):
+    """A ``dynamixel_sdk.PortHandler`` whose reads wait on the file descriptor for the reply bytes.
+
+    The SDK's ``rxPacket`` loops on ``readPort`` (non-blocking, ``timeout=0``) until a status packet
+    is complete or ``isPacketTimeout()``. Here ``readPort`` serves the bytes from a receive buffer and,
+    when it is empty, waits with ``poll`` until bytes are readable or the packet timeout the SDK set
+    for this transaction has run out (then it returns nothing and the SDK reports the timeout as
+    before); one ``read`` takes every byte that has arrived (the three status packets of a sync read
+    usually come in one). ``clearPort`` empties the buffer with the OS's. Packets, CRCs, timeouts and
+    results stay the SDK's; read errors raise pyserial's ``SerialException`` as pyserial would.
+    """
+    import errno
+    import os
+
+    import serial
+
+    retry = (errno.EAGAIN, errno.EALREADY, errno.EWOULDBLOCK, errno.EINPROGRESS, errno.EINTR)
+
+    class WaitingPortHandler(sdk.PortHandler):
+        _poller = None
+        _fd = -1
+
+        def setupPort(self, cflag_baud):
+            self._rx = bytearray()
+            ok = super().setupPort(cflag_baud)
+            self._fd = self.ser.fileno()
+            self._poller = select.poll()
+            self._poller.register(self._fd, select.POLLIN | select.POLLPRI)
+            return ok
+
+        def closePort(self):
+            self._rx.clear()
+            self._poller = None
+            super().closePort()
+
+        def clearPort(self):
+            self._rx.clear()
+            super().clearPort()
+
+        def getBytesAvailable(self):
+            return len(self._rx) + super().getBytesAvailable()
+
+        def readPort(self, length):
+            rx = self._rx
+            if not rx:
+                poller = self._poller
+                if poller is None:                       # closed: as the SDK's port
+                    return self.ser.read(length)
+                if not poller.poll(0):
+                    left_ms = self.packet_timeout - self.getTimeSinceStart()
+                    if left_ms <= 0.0 or not poller.poll(left_ms):
+                        return b""
+                try:
+                    got = os.read(self._fd, 4096)
+                except OSError as e:
+                    if e.errno in retry:
+                        return b""
+                    raise serial.SerialException(f"read failed: {e}") from e
+                if not got:
+                    raise serial.SerialException(
+                        "device reports readiness to read but returned no data "
+                        "(device disconnected or multiple access on port?)")
+                rx += got
+            out = bytes(rx[:length])
+            del rx[:length]
+            return out
+
+    return WaitingPortHandler(port_name)
+
+
 class WinchBus:
     """The winches of one robot on one Dynamixel bus (XM430-W210-R, extended position mode).
 
@@ -195,6 +272,10 @@ class WinchBus:
             raise ValueError(f"direction entries must be +1 or -1, got {self.direction.tolist()}")
         if not radius_m > 0 or not pulses_per_rev > 0:
             raise ValueError("radius_m and pulses_per_rev must be > 0")
+        self.zero_l2.setflags(write=False)                   # cached as floats below
+        self.direction.setflags(write=False)
+        self._zero_l2 = tuple(self.zero_l2.tolist())
+        self._direction = tuple(self.direction.tolist())
         self.radius_m = float(radius_m)
         self.pulses_per_rev = int(pulses_per_rev)
         self.m_per_tick = self.radius_m * 2.0 * math.pi / self.pulses_per_rev
@@ -208,7 +289,7 @@ class WinchBus:
         self._errors = {i: 0 for i in self.ids}
         self._goal_ticks: dict[int, int] = {}
         self.port_name = str(port)
-        self._port = sdk.PortHandler(self.port_name)
+        self._port = _waiting_port_handler(sdk, self.port_name)
         self._ph = sdk.PacketHandler(2.0)
         try:
             opened = self._port.openPort()
@@ -221,10 +302,6 @@ class WinchBus:
         self._reader = sdk.GroupSyncRead(self._port, self._ph, _BLOCK_START, _BLOCK_LEN)
         for i in self.ids:
             self._reader.addParam(i)
-        # wire time of the sync read's replies (11 bytes of framing + data per motor, 10 bits a byte),
-        # 80 % of it slept before polling (Return Delay Time is 0)
-        reply_bytes = len(self.ids) * (11 + _BLOCK_LEN)
-        self._reply_wait_s = 0.8 * reply_bytes * 10.0 / float(baud) - 1e-4
         try:
             self._initialise(model_number, velocity_p_gain, velocity_i_gain, position_p_gain,
                              bus_watchdog_s, torque_on)
@@ -235,7 +312,15 @@ class WinchBus:
     # ------------------------------------------------------------------ conversions (eq. 16)
     def ticks_to_l2(self, ticks: Sequence[int]) -> np.ndarray:
         """Cable free lengths (m) of Present Position registers (pulses), eq. (16) of begey2019."""
-        return self.zero_l2 + self.direction * self.m_per_tick * np.asarray(ticks, float)
+        t = np.asarray(ticks, float)
+        if t.shape != self.zero_l2.shape:                    # broadcasting, as numpy does
+            return self.zero_l2 + self.direction * self.m_per_tick * t
+        k = self.m_per_tick
+        return np.array([z + d * k * v for z, d, v in zip(self._zero_l2, self._direction, t.tolist())])
+
+    def _signed(self, unit: float, raw: Sequence[int]) -> np.ndarray:
+        """``direction * unit * raw`` per motor (SI, cable sign convention; no negative zero)."""
+        return np.array([d * unit * float(r) + 0.0 for d, r in zip(self._direction, raw)])
 
     def l2_to_ticks(self, l2: Sequence[float]) -> list[int]:
         """Goal Position registers (pulses) for cable free lengths ``l2`` (m); inverse of `ticks_to_l2`.
@@ -250,15 +335,17 @@ class WinchBus:
         l2 = np.asarray(l2, float)
         if l2.shape != self.zero_l2.shape:
             raise ValueError(f"goal l2 needs shape {self.zero_l2.shape}, got {l2.shape}")
-        if not np.all(np.isfinite(l2)):
-            raise NonFiniteInput(f"non-finite goal l2 {l2.tolist()}")
-        ticks = np.rint((l2 - self.zero_l2) / (self.direction * self.m_per_tick))
+        values = l2.tolist()
+        if not all(map(math.isfinite, values)):
+            raise NonFiniteInput(f"non-finite goal l2 {values}")
+        k = self.m_per_tick
+        ticks = [round((v - z) / (d * k)) for v, z, d in zip(values, self._zero_l2, self._direction)]
         lim = xm430.EXTENDED_POSITION_LIMIT
-        bad = np.abs(ticks) > lim
-        if np.any(bad):
-            raise ValueError(f"goal l2 {l2.tolist()} m beyond the extended position range "
-                             f"(+-{lim} pulses) on motor(s) {[self.ids[k] for k in np.flatnonzero(bad)]}")
-        return [int(t) for t in ticks]
+        bad = [self.ids[j] for j, t in enumerate(ticks) if abs(t) > lim]
+        if bad:
+            raise ValueError(f"goal l2 {values} m beyond the extended position range "
+                             f"(+-{lim} pulses) on motor(s) {bad}")
+        return ticks
 
     # ------------------------------------------------------------------ transactions
     def _transact(self, what: str, dxl_id: int | None, fn: Callable[[], tuple[int, int, object]]) -> object:
@@ -400,17 +487,14 @@ class WinchBus:
             result = self._reader.txPacket()
             if result != sdk.COMM_SUCCESS:
                 return result, 0, None
-            # the SDK busy-polls the port until the replies are complete: sleep through most of
-            # their wire time first (the replies are never earlier than that), saving a core's spin
-            if self._reply_wait_s > 0.0:
-                time.sleep(self._reply_wait_s)
             blocks = []
-            for i in self.ids:
+            for k, i in enumerate(self.ids):
                 data, result, error = self._ph.readRx(self._port, i, _BLOCK_LEN)
-                if result != sdk.COMM_SUCCESS or (error & _ERR_NUMBER_MASK):
-                    return result, error, None
-                if len(data) < _BLOCK_LEN:
-                    return sdk.COMM_RX_CORRUPT, 0, None
+                failed = result != sdk.COMM_SUCCESS or (error & _ERR_NUMBER_MASK)
+                if failed or len(data) < _BLOCK_LEN:
+                    if result != sdk.COMM_RX_TIMEOUT:
+                        self._drain_replies(self.ids[k + 1:])
+                    return (result, error, None) if failed else (sdk.COMM_RX_CORRUPT, 0, None)
                 blocks.append((bytes(data), error))
             return sdk.COMM_SUCCESS, 0, blocks
         blocks = self._transact("sync read Present_Current..Present_Position", None, once)
@@ -431,13 +515,26 @@ class WinchBus:
         self.counters.cycles += 1
         reading = WinchReading(
             stamp_ns=stamp[0], l2=self.ticks_to_l2(pos),
-            velocity_mps=self.direction * self.mps_per_unit * np.asarray(vel, float) + 0.0,
-            current_A=self.direction * xm430.CURRENT_A_PER_UNIT * np.asarray(cur, float) + 0.0,
+            velocity_mps=self._signed(self.mps_per_unit, vel),
+            current_A=self._signed(xm430.CURRENT_A_PER_UNIT, cur),
             ticks=tuple(pos), error_bits=tuple(self._errors[i] for i in self.ids))
         self.last = reading
         if faults:
             raise MotorFault(faults, reading)
         return reading
+
+    def _drain_replies(self, ids: Sequence[int]) -> None:
+        """Consume the status packets still due from ``ids`` after a failed reply of a sync read.
+
+        The other motors keep answering the failed request; a retry sent before their replies are in
+        would read them as its own (same IDs, valid CRCs) and the bus would stay one request behind.
+        Bounded by the request's packet timeout; stops at the first silent motor.
+        """
+        sdk = self._sdk
+        for i in ids:
+            _, result, _ = self._ph.readRx(self._port, i, _BLOCK_LEN)
+            if result == sdk.COMM_RX_TIMEOUT:
+                return
 
     def _note_error(self, dxl_id: int, bits: int) -> None:
         if bits & ~self._errors[dxl_id]:

@@ -1,0 +1,96 @@
+"""WinchBus's port handler waits on the file descriptor for replies; failed sync reads drain their replies.
+
+The port handler is exercised on a bare pseudo-terminal pair (bytes written to the master side are
+what a device would answer); the bus behaviour against the XM430 emulator in its own process.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+import pytest
+
+sdk = pytest.importorskip("dynamixel_sdk")
+
+IDS = (1, 2, 3)
+ZERO = (1.0, 1.3, 1.0)
+
+
+@pytest.fixture()
+def pty_port():
+    from stack.devices.dynamixel import _waiting_port_handler
+
+    master, slave = os.openpty()
+    port = _waiting_port_handler(sdk, os.ttyname(slave))
+    assert port.openPort() and port.setBaudRate(1_000_000)
+    yield port, master
+    port.closePort()
+    os.close(master)
+    os.close(slave)
+
+
+def test_read_waits_for_late_bytes_within_the_packet_timeout(pty_port):
+    port, master = pty_port
+    port.setPacketTimeoutMillis(5000.0)
+    timer = threading.Timer(0.05, os.write, (master, b"\xff\xff\xfd\x00\x01"))
+    timer.start()
+    try:
+        got = port.readPort(11)              # nothing there yet: waits on the fd, not a fixed time
+    finally:
+        timer.join()
+    assert got == b"\xff\xff\xfd\x00\x01"
+
+
+def test_read_gives_up_when_the_packet_timeout_has_run_out(pty_port):
+    port, master = pty_port
+    port.setPacketTimeoutMillis(20.0)
+    assert port.readPort(11) == b""
+    assert port.isPacketTimeout()            # the SDK's own timeout decides, as before
+
+
+def test_bytes_beyond_a_read_stay_buffered_until_cleared(pty_port):
+    port, master = pty_port
+    port.setPacketTimeoutMillis(5000.0)
+    os.write(master, bytes(range(30)))
+    assert port.readPort(11) == bytes(range(11))
+    assert port.getBytesAvailable() >= 19
+    assert port.readPort(100) == bytes(range(11, 30))
+    os.write(master, b"stale")
+    assert port.readPort(2) == b"st"
+    port.clearPort()                         # what the SDK does before each instruction
+    assert port.getBytesAvailable() == 0
+    port.setPacketTimeoutMillis(10.0)
+    assert port.readPort(3) == b""
+
+
+@pytest.fixture(scope="module")
+def emulator():
+    from sim.dynamixel.server import BusServerProcess
+
+    with BusServerProcess(IDS, 1_000_000, seed=5) as srv:       # wire time on: replies come one by one
+        yield srv
+
+
+def test_a_failed_sync_read_does_not_leave_replies_for_the_next_request(emulator):
+    """A third of the status packets arrive with a bad CRC. A failed attempt is retried while the other
+    motors are still answering it; each read must still be answered by replies to that read (so the
+    sync write before it was applied), never by late replies to a failed attempt."""
+    from stack.devices.dynamixel import WinchBus
+
+    emulator.command("reset")
+    bus = WinchBus(emulator.path, 1_000_000, IDS, radius_m=0.03, zero_l2_m=ZERO, direction=(1.0, -1.0, 1.0),
+                   retries=30)
+    try:
+        emulator.command("set_fault", name="crc_corrupt_probability", value=0.3)
+        for k in range(100):
+            goal = np.array(ZERO) + 0.001 * (k % 9) * np.array([1.0, -1.0, 0.5])
+            sent = bus.write(goal)
+            bus.read()
+            assert [emulator.command("read", id=i, name="Goal_Position") for i in IDS] == sent, k
+        assert bus.counters.crc_errors > 50 and bus.counters.bus_errors == 0
+    finally:
+        emulator.command("clear_faults")
+        bus.close("torque_off")
+
