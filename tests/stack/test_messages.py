@@ -23,7 +23,7 @@ SAMPLES = {
     "WinchGoal": dict(l2=[1.0, 1.1, 1.2], mode="position"),
     "WinchState": dict(position_m=[1.0, 1.1, 1.2], velocity_mps=[0.0, 0.01, -0.01],
                        current_A=[0.2, 0.3, 0.25], error_bits=[0, 0, 4], torque=True),
-    "ControlStatus": dict(mode="dvs", armed=True, hold_cause="", tensions=[10.0, 12.0, 11.0],
+    "ControlStatus": dict(mode="dvs", armed=True, hold_cause="", tensions=[10.0, 12.0, 11.0], tensions_est=[11.0, 12.5, -1.0],
                           clamps=2, overruns=0, period_s=0.01, step_s=2.1e-4, lateness_s=5e-5,
                           counters={"poses": 1000, "stale_pose": 3}, X_ref=[0.1, -0.1, 0.0],
                           traj_t0_ns=1_700_000_000_000_000_000, traj={"kind": "square", "side_m": 0.21}),
