@@ -336,10 +336,13 @@ def run(ctx: ServiceContext) -> None:
                              o=None if (tag is None or p is None) else np.asarray(p.o, float))
             # ---- liveliness and e-stop
             alive = watcher.alive()
-            watched |= alive & {"camera", "imu", "winch"}
+            watched |= alive & {"camera", "imu", "winch", "teleop"}
             dead = next((s for s in sorted(watched) if s not in alive), None)
             if dead:
                 watched.discard(dead)
+                if dead == "teleop" and ctl.mode != "teleop":   # only teleoperation depends on it
+                    ctx.log.warning("teleop service lost (not in use)")
+                    dead = None
             # ---- commands
             with lock:
                 pending, commands[:] = list(commands), []

@@ -1,6 +1,8 @@
 """Teleoperation through the injected joystick moves the simulated robot; releasing the dead-man stops it."""
 
 import json
+import os
+import signal
 import socket
 import time
 
@@ -69,8 +71,21 @@ def test_joystick_moves_the_robot_and_release_stops_it(tmp_path):
                     time.sleep(0.01)
                 windows.append(float(np.mean(xs)))
             pad.close()
+            # the joystick's service dies while teleoperating: control holds, naming it
+            assert status.get().mode == "teleop", status.get().hold_cause
+            t_kill = time.time_ns()
+            os.kill(st.procs["teleop"].pid, signal.SIGKILL)
+            st.procs["teleop"].wait(timeout=5.0)
+            t_end = time.time() + 10.0
+            while time.time() < t_end and not (status.get().mode == "hold" and "teleop" in status.get().hold_cause):
+                status.wait_new(0.5)
+            held = status.get()
+            print(f"teleop SIGKILL: control {held.mode} ({held.hold_cause!r}) "
+                  f"{1e-6 * (int(held.stamp_ns) - t_kill):.0f} ms after the kill")
+            assert held.mode == "hold" and "service lost: teleop" in held.hold_cause and not held.armed
     finally:
         codes = st.stop()
+    assert codes.pop("teleop") == -signal.SIGKILL
     vmax = r.config["control"]["teleop"]["max_velocity"][0]
     drift = abs(windows[1] - windows[0])
     print(f"teleop: moved {1e3 * (x1[0] - x0[0]):.1f} mm right in 1.5 s (max {1e3 * vmax * 1.5:.0f} mm); "
