@@ -94,6 +94,9 @@ corrections are the vision delay on a swaying platform (0.05 rad/s times a late 
 which must not re-anchor it (the reference would swallow a bias step)."""
 SATURATION_FRACTION = 0.999
 """A reading above this fraction of the full scale counts as saturated."""
+POSE_CORRECTION_HZ = 100.0
+"""Rate at which the ``imu`` source takes the vision orientation (the gyro carries it between): the
+camera's 500 poses/s would cost a decode each for a correction a fifth of them make as well."""
 
 FLAGS = dict(messages.VELOCITY_FLAGS)
 """Velocity flag bits (:data:`stack.messages.VELOCITY_FLAGS`); this service sets ``bus_error`` (reads
@@ -462,6 +465,8 @@ def run(ctx: ServiceContext) -> None:
         zero = [0.0, 0.0, 0.0]
         last_pose_seen = None
         last_error_log = -math.inf
+        pose_every = max(1, int(round(1.0 / (period * POSE_CORRECTION_HZ))))
+        tick = 0
         while True:
             if rate.sleep(ctx.stop) is None:
                 break
@@ -509,7 +514,8 @@ def run(ctx: ServiceContext) -> None:
                 missed = True
             # ---- poses (loop thread only: the estimators are not thread-safe)
             theta_before = src.theta
-            if kind == "imu":
+            tick += 1
+            if kind == "imu" and tick % pose_every == 0:
                 rec = pose_sub.get_received()
                 if rec is not None and rec is not last_pose_seen:
                     last_pose_seen = rec

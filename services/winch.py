@@ -313,8 +313,8 @@ def _reboot_motors(ctx, bus, w, cfg, faulted: dict, held: list) -> list:
     its gains are written again, its Goal Position set to its Present Position, then its torque turned
     on. The other motors keep their goals.
 
-    Uses the driver's transaction helpers (``WinchBus._transact``, ``_write``) until the driver has a
-    reboot call of its own.
+    The reboot itself is :meth:`stack.devices.dynamixel.WinchBus.reboot`; the half-turn check is this
+    service's policy.
 
     Raises
     ------
@@ -328,31 +328,11 @@ def _reboot_motors(ctx, bus, w, cfg, faulted: dict, held: list) -> list:
     half_turn = bus.pulses_per_rev // 2
     for dxl_id in list(faulted):
         k = bus.ids.index(dxl_id)
-        before = None if bus.last is None else int(bus.last.ticks[k])
-
-        def reboot(i=dxl_id):
-            result, error = bus._ph.reboot(bus._port, i)
-            return result, error, None
-        bus._transact("reboot", dxl_id, reboot)
+        before, present = bus.reboot(dxl_id, wait_s=REBOOT_WAIT_S, poll_s=REBOOT_POLL_S)
         ctx.count("reboots")
-        deadline = time.monotonic() + REBOOT_WAIT_S
-        while True:
-            _model, result, _error = bus._ph.ping(bus._port, dxl_id)
-            if result == bus._sdk.COMM_SUCCESS:
-                break
-            if time.monotonic() > deadline:
-                raise BusError(f"motor {dxl_id}: no answer {REBOOT_WAIT_S:g} s after its reboot")
-            time.sleep(REBOOT_POLL_S)
-        for name, value in (("Velocity_I_Gain", w.velocity_i_gain), ("Velocity_P_Gain", w.velocity_p_gain),
-                            ("Position_P_Gain", cfg["position_p_gain"])):
-            if value is not None:
-                bus._write(dxl_id, name, int(value))
-        present = bus.read_register(dxl_id, "Present_Position")
         if before is not None and abs(present - before) > half_turn:
             raise DeviceFault(f"motor {dxl_id}: position {present} after the reboot, {before} before "
                               f"(multi-turn count lost?): re-home the winch")
-        bus._write(dxl_id, "Goal_Position", present)
-        bus._write(dxl_id, "Torque_Enable", 1)
         held[k] = present
         ctx.counters.pop(f"fault_id{dxl_id}", None)
         ctx.log.warning("motor %d rebooted (hardware error 0x%02x cleared); holding at %d pulses (%+.1f mm)",

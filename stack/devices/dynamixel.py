@@ -302,6 +302,9 @@ class WinchBus:
         self._reader = sdk.GroupSyncRead(self._port, self._ph, _BLOCK_START, _BLOCK_LEN)
         for i in self.ids:
             self._reader.addParam(i)
+        self._gains = (("Velocity_I_Gain", velocity_i_gain), ("Velocity_P_Gain", velocity_p_gain),
+                       ("Position_P_Gain", position_p_gain))
+        self._watchdog_s = bus_watchdog_s
         try:
             self._initialise(model_number, velocity_p_gain, velocity_i_gain, position_p_gain,
                              bus_watchdog_s, torque_on)
@@ -431,8 +434,64 @@ class WinchBus:
         if torque_on:
             self.set_torque(True)
         if watchdog_s is not None:
-            units = max(1, min(127, math.ceil(float(watchdog_s) / xm430.BUS_WATCHDOG_S_PER_UNIT)))
-            self._write_all("Bus_Watchdog", units)
+            self._write_all("Bus_Watchdog", self._watchdog_units())
+
+    def _watchdog_units(self) -> int | None:
+        if self._watchdog_s is None:
+            return None
+        return max(1, min(127, math.ceil(float(self._watchdog_s) / xm430.BUS_WATCHDOG_S_PER_UNIT)))
+
+    def reboot(self, dxl_id: int, wait_s: float = 2.0, poll_s: float = 0.02) -> tuple[int | None, int]:
+        """Reboot one motor (clears its Hardware Error Status) and bring it back holding where it is.
+
+        The XM430 restarts with its RAM defaults (e-Manual "Reboot": torque off, default gains, Goal
+        Position = Present Position, Bus Watchdog off); EEPROM (ID, Operating Mode, Return Delay Time) is
+        kept. The motor is pinged until it answers (``wait_s``), its gains and bus watchdog are written
+        again, its Goal Position set to its Present Position and, if the bus had torque on, its torque
+        turned on. The other motors are not touched.
+
+        Returns
+        -------
+        (ticks before, ticks now) : the motor's position in the last reading before the reboot (None if
+            there was none) and after it (pulses). The caller decides whether the difference is
+            acceptable (a multi-turn count lost across the reboot moves the cable's zero).
+
+        Raises
+        ------
+        BusError
+            No answer within ``wait_s``.
+        """
+        sdk = self._sdk
+        dxl_id = int(dxl_id)
+        k = self.ids.index(dxl_id)
+        before = None if self.last is None else int(self.last.ticks[k])
+
+        def once():
+            result, error = self._ph.reboot(self._port, dxl_id)
+            return result, error, None
+        self._transact("reboot", dxl_id, once)
+        deadline = time.monotonic() + float(wait_s)
+        while True:
+            _model, result, _error = self._ph.ping(self._port, dxl_id)
+            if result == sdk.COMM_SUCCESS:
+                break
+            if time.monotonic() > deadline:
+                raise BusError(f"motor {dxl_id}: no answer {wait_s:g} s after its reboot")
+            time.sleep(poll_s)
+        for name, value in self._gains:
+            if value is not None:
+                self._write(dxl_id, name, int(value))
+        units = self._watchdog_units()
+        if units is not None:
+            self._write(dxl_id, "Bus_Watchdog", units)
+        present = self._read(dxl_id, "Present_Position")
+        self._write(dxl_id, "Goal_Position", present)
+        self._goal_ticks[dxl_id] = present
+        self._writer.changeParam(dxl_id, list(_F_GOAL.encode(present)))
+        if self.torque:
+            self._write(dxl_id, "Torque_Enable", 1)
+        self._errors[dxl_id] = 0
+        return before, present
 
     def set_torque(self, on: bool) -> None:
         """Torque Enable on every motor."""

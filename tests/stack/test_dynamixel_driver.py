@@ -142,6 +142,31 @@ def test_hardware_error_is_a_fault_naming_the_motor(bus, fresh):
     assert reg(fresh, 1, "Torque_Enable") == 1
 
 
+def test_reboot_clears_the_error_and_brings_the_motor_back_holding(fresh):
+    from stack.devices.dynamixel import MotorFault
+
+    b = open_bus(fresh, bus_watchdog_s=0.1)
+    try:
+        b.read()
+        fresh.command("hardware_error", id=2, bits=int(xm430.HardwareError.OVERLOAD))
+        with pytest.raises(MotorFault):
+            b.read()
+        others = [reg(fresh, i, "Goal_Position") for i in (1, 3)]
+        before, present = b.reboot(2)
+        assert reg(fresh, 2, "Hardware_Error_Status") == 0
+        assert reg(fresh, 2, "Torque_Enable") == 1                  # holding again
+        assert reg(fresh, 2, "Goal_Position") == present == reg(fresh, 2, "Present_Position")
+        assert abs(present - before) < 50                             # it did not move across the reboot
+        assert reg(fresh, 2, "Velocity_P_Gain") == 180 and reg(fresh, 2, "Position_P_Gain") == 1000
+        assert reg(fresh, 2, "Bus_Watchdog") == 5                     # RAM items written again
+        assert [reg(fresh, i, "Goal_Position") for i in (1, 3)] == others
+        assert b.goal_ticks[1] == present
+        reading = b.read()                                            # the bus reads clean again
+        assert reading.error_bits == (0, 0, 0)
+    finally:
+        b.close("torque_off")
+
+
 def test_crc_corruption_is_retried_and_never_applies_a_wrong_goal(bus, fresh):
     bus.retries = 6
     fresh.command("set_fault", name="crc_corrupt_probability", value=0.1)
