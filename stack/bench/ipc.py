@@ -1,6 +1,6 @@
 """Figures between processes: frame transport, control messages, the winch bus cycle.
 
-- Frame sim -> camera (640x480 mono8, 300 KB) at 100 Hz: the shared-memory ring + FRAME notification
+- Frame sim -> camera (640x480 mono8, 300 KB) at 500 Hz (the PiSaRo2 camera): the shared-memory ring + FRAME notification
   against the same frame in a plain Zenoh put over TCP (shared memory off), with the user-space copies
   per frame (:func:`stack.bench_frames.run_mode`).
 - Control messages (WinchGoal, 3 cables) one-way between processes at 1 kHz
@@ -24,20 +24,29 @@ IDS = (1, 2, 3)
 BAUD = 1_000_000
 
 
-def frames(n: int, rate_hz: float = 100.0) -> list[dict]:
-    """Ring + notification vs plain Zenoh put over TCP, exposure stamp -> pixels in the consumer."""
+def frames(n: int, rate_hz: float = 500.0) -> list[dict]:
+    """Ring + notification vs plain Zenoh put over TCP, exposure stamp -> pixels in the consumer, at the
+    camera rate of configs/pisaro2.toml (500 Hz); the notification alone is measured too (what the ring
+    adds is the difference)."""
     from stack import bench_frames as bf
 
     ring = bf.run_mode("ring", n, rate_hz)
     tcp = bf.run_mode("tcp", n, rate_hz)
+    notify = bf.run_mode("notify", n, rate_hz)
     note = (f"{n} frames at {rate_hz:g} Hz between two processes; received ring {ring['received']}/"
-            f"{ring['sent']} (bad {ring['bad']}), tcp {tcp['received']}/{tcp['sent']}")
+            f"{ring['sent']} (bad {ring['bad']}), tcp {tcp['received']}/{tcp['sent']}; the FRAME notification "
+            f"alone (no frame): median {notify['p50_s'] * 1e6:.0f} us, p99 {notify['p99_s'] * 1e6:.0f} us "
+            f"(frames.notify_median): the ring's own share is the difference")
     base = "plain Zenoh put of the frame over TCP (shared memory off)"
     return [
         figure("frames.ring_median", "frame sim -> camera (300 KB), ring + notification, median",
-               ring["p50_s"] * 1e6, "us", base, tcp["p50_s"] * 1e6, None, note),
+               ring["p50_s"] * 1e6, "us", base, tcp["p50_s"] * 1e6, "<= 200", note),
         figure("frames.ring_p99", "frame sim -> camera (300 KB), ring + notification, p99",
                ring["p99_s"] * 1e6, "us", base, tcp["p99_s"] * 1e6, None, note),
+        figure("frames.notify_median", "FRAME notification alone (about 100 B, no frame), median",
+               notify["p50_s"] * 1e6, "us", base, tcp["p50_s"] * 1e6, None,
+               f"the Zenoh + Python floor of the ring path on this machine; {notify['received']}/"
+               f"{notify['sent']} received"),
         figure("frames.copies", "user-space copies of the whole frame per frame, ring path", 1, "copies",
                base, 4, None, f"ring: {bf.COPIES['ring']}; tcp: {bf.COPIES['tcp']}"),
     ]
