@@ -83,3 +83,33 @@ class Counter:
     def delays_s(self) -> list[float]:
         with self.lock:
             return [(r - s) * 1e-9 for r, s in self.recv]
+
+
+def started_stack(cfg: Path, lines: list[str], wait_alive_s: float = 60.0, **kw):
+    """A :class:`services.launcher.Stack` of ``cfg`` with the simulator, started (its log lines go to
+    ``lines``); on a failed start it is stopped and the log's tail printed before the error goes on."""
+    from services.launcher import Stack
+
+    st = Stack(cfg, sim=True, log=lines.append, **kw)
+    try:
+        st.start(wait_alive_s=wait_alive_s)
+    except BaseException:
+        st.stop()
+        print("\n".join(lines[-60:]))
+        raise
+    return st
+
+
+def terminate(*procs, timeout_s: float = 10.0) -> None:
+    """SIGTERM every live process, wait for each, SIGKILL those that did not end in ``timeout_s``."""
+    import subprocess
+
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout_s)

@@ -11,7 +11,6 @@ simulator's shared motor table), and prints the figures.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import threading
 import time
@@ -26,7 +25,7 @@ from stack import robot as robot_mod
 from stack import transport
 
 from .stackutil import private_config
-from .test_faults import MAX_GOAL_MOVE_M, SLOW_SQUARE, Log, Rig, _ms
+from .test_faults import MAX_GOAL_MOVE_M, SLOW_SQUARE, Log, Rig, _ms, rig
 
 FLAGS = M.VELOCITY_FLAGS
 
@@ -173,18 +172,8 @@ class DeviceRig(Rig):
         return max(float(np.abs(self.ticks_to_l2(g)[k] - self.ticks_to_l2(ref)[k]).max()) for g in later)
 
 
-@contextlib.contextmanager
 def device_rig(tmp_path, tolerant: bool = False, replace: dict | None = None):
-    r = DeviceRig(tmp_path, tolerant, replace)
-    try:
-        yield r.start()
-    except BaseException:
-        print("\n".join(r.lines[-80:]))
-        raise
-    finally:
-        r.codes = r.close()
-    failed = {n: c for n, c in r.codes.items() if n not in r.killed and c != 0}
-    assert not failed, f"services that did not exit cleanly: {failed}\n" + "\n".join(r.lines[-40:])
+    return rig(tmp_path, tolerant, cls=DeviceRig, replace=replace)
 
 
 def _velocity_error(r: DeviceRig, t0_ns: int, t1_ns: int) -> tuple[float, int]:

@@ -279,12 +279,14 @@ class Rig:
 
 
 @contextlib.contextmanager
-def rig(tmp_path, tolerant: bool = False):
-    r = Rig(tmp_path, tolerant)
+def rig(tmp_path, tolerant: bool = False, cls=None, **kw):
+    """A started ``cls`` (default :class:`Rig`) for the ``with`` block; its log tail is printed on a failure
+    and every service not killed by the test must exit 0."""
+    r = (cls or Rig)(tmp_path, tolerant, **kw)
     try:
         yield r.start()
     except BaseException:
-        print("\n".join(r.lines[-60:]))
+        print("\n".join(r.lines[-80:]))
         raise
     finally:
         r.codes = r.close()

@@ -34,14 +34,13 @@ import pytest
 
 from services.common import zenoh_config_for
 from services.imu import RAW_DECIMATION
-from services.launcher import Stack
 from services.monitor import FLUSH_S, _reencode, read_mcap
 from stack import messages as M
 from stack import robot as robot_mod
 from stack import transport
 
 from ..conftest import CONFIGS, ROOT
-from .stackutil import private_config
+from .stackutil import private_config, started_stack
 
 RECORD_S = 30.0
 """Length of the "long" recording, s: 60 flush periods and some 70 000 messages (~2300 messages/s as
@@ -83,13 +82,7 @@ def stack(tmp_path_factory):
     cfg = private_config(tmp, replace={r"^zenoh_config = .*$": f'zenoh_config = "{_zenoh_config(tmp)}"'})
     r = robot_mod.load(cfg)
     lines: list[str] = []
-    st = Stack(cfg, sim=True, log=lines.append)
-    try:
-        st.start(wait_alive_s=60.0)
-    except BaseException:
-        st.stop()
-        print("\n".join(lines[-60:]))
-        raise
+    st = started_stack(cfg, lines)
     try:
         with transport.open_session(zenoh_config_for(r, "monitor")) as s:
             dims = {"n": r.n_cables, "dof": r.dof}

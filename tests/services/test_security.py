@@ -30,7 +30,7 @@ from stack import messages, transport
 from stack.clock import now_ns
 
 from ..conftest import CONFIGS, ROOT
-from .stackutil import private_config
+from .stackutil import private_config, terminate
 
 pytest.importorskip("dynamixel_sdk")
 pytest.importorskip("zenoh")
@@ -147,15 +147,7 @@ def secure(tmp_path_factory):
             assert s.control_status.wait_new(WAIT_S) is not None, s.log("control")
             yield s
         finally:
-            for p in procs.values():
-                if p.poll() is None:
-                    p.terminate()
-            for p in procs.values():
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(10)
+            terminate(*procs.values())
             s.close()
 
 

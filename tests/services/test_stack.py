@@ -17,7 +17,7 @@ from stack import transport
 from stack.trajectory import Square
 
 from ..conftest import ROOT
-from .stackutil import Counter, private_config
+from .stackutil import Counter, private_config, started_stack
 
 
 @pytest.fixture(scope="module")
@@ -25,13 +25,7 @@ def running(tmp_path_factory):
     cfg = private_config(tmp_path_factory.mktemp("stack"))
     r = robot_mod.load(cfg)
     lines = []
-    st = Stack(cfg, sim=True, log=lines.append)
-    try:
-        st.start(wait_alive_s=60.0)
-    except BaseException:
-        st.stop()
-        print("\n".join(lines[-60:]))
-        raise
+    st = started_stack(cfg, lines)
     with transport.open_session(zenoh_config_for(r, "monitor")) as s:
         yield st, r, s, lines
     codes = st.stop()

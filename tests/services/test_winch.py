@@ -22,6 +22,8 @@ import pytest
 from stack import messages, transport
 from stack.clock import now_ns
 
+from .stackutil import terminate
+
 pytest.importorskip("dynamixel_sdk")
 pytest.importorskip("zenoh")
 
@@ -149,13 +151,7 @@ def stack(tmp_path_factory):
                                        and s.status.get().state == "running", WAIT_S), s.log()
             yield s
         finally:
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(10)
+            terminate(proc)
             s.close()
 
 
