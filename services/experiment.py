@@ -148,6 +148,8 @@ def _variant_config(path: str, variant: dict | None, tmpdir: Path) -> str:
         text = re.sub(r"^velocity_source = .*$", f'velocity_source = "{variant["velocity"]}"', text, flags=re.M)
         text = re.sub(r"^event_mode = .*$", f"event_mode = {'true' if variant['event'] else 'false'}", text,
                       flags=re.M)
+        if variant["event"]:      # the winch service writes each goal as it arrives
+            text = re.sub(r"^(goal_timeout_ms = .*)$", r"\1\nevent_driven = true", text, count=1, flags=re.M)
     out = tmpdir / Path(path).name
     out.write_text(text)
     return str(out)

@@ -10,7 +10,12 @@ Each cycle, on absolute deadlines at ``[services.winch].rate_hz`` (`stack.clock.
    ``engaged=False``) lets goals in again, still under the step limit from the held position;
 2. one bus cycle (`stack.devices.dynamixel.WinchBus`): GroupSyncWrite of the goal, GroupSyncRead of
    current, velocity and position;
-3. publish `messages.WINCH_STATE` with ``stamp_ns`` = time of the read.
+3. publish `messages.WINCH_STATE` with ``stamp_ns`` = time of the read, ``goal_stamp_ns`` = the stamp of
+   the goal written (absent while holding) and ``written_ns`` = when the write completed.
+
+With ``[services.winch].event_driven`` (for the control's event mode) a cycle also starts as soon as a
+new goal arrives, so a goal reaches the bus without waiting for the next deadline; the step limit is
+then a goal period's worth (the camera frame period) instead of a bus cycle's.
 
 A failed bus cycle is retried on the next one; after `MAX_BUS_FAILURES` consecutive failures the
 service raises the e-stop.
@@ -164,7 +169,15 @@ def run(ctx) -> None:
     port = str(ctx.run_dir / "dynamixel") if ctx.sim else cfg["port"]
     log = ctx.log
 
-    goals = ctx.latest(messages.winch_goal(ctx.robot_name), messages.WINCH_GOAL, polled=True)
+    event_driven = bool(cfg.get("event_driven"))
+    # event-driven: a goal is written as soon as it arrives (the control's event mode, one goal per pose),
+    # and the step limit then allows a goal period's worth of motion (the camera's frame period), not a
+    # bus cycle's; polled: the freshest goal every 1/rate_hz
+    goal_period = period
+    if event_driven:
+        cam = ctx.cfg.get("camera") or {}
+        goal_period = min(period, 1.0 / float(cam.get("rate_hz", 1.0 / period)))
+    goals = ctx.latest(messages.winch_goal(ctx.robot_name), messages.WINCH_GOAL, polled=not event_driven)
     state_pub = ctx.publisher(messages.winch_state(ctx.robot_name), messages.WINCH_STATE, express=True)
     estop_seen = threading.Event()
     ctx.on_estop(lambda reason: estop_seen.set())
@@ -192,10 +205,14 @@ def run(ctx) -> None:
         faulted: dict[int, int] = {}        # motor ID -> Hardware Error Status, latched until rebooted
         reboot_due = False
         rate = Rate(period)
-        log.info("winch bus up on %s: ids %s, %.0f Hz, max goal step %.2f mm per cycle", port, w.ids,
-                 cfg["rate_hz"], 1e3 * max_goal_step_m(v_max, period))
+        n_goals = 0
+        written_ns = None
+        log.info("winch bus up on %s: ids %s, %.0f Hz%s, max goal step %.2f mm per goal period", port, w.ids,
+                 cfg["rate_hz"], " and at each new goal" if event_driven else "",
+                 1e3 * max_goal_step_m(v_max, goal_period))
         ctx.ready()
         while not ctx.stop.is_set():
+            t_cycle = time.monotonic()
             ctx.watchdog()
             # ---- choose the goal (no I/O) ----------------------------------------------------------
             msg = goals.get()
@@ -226,7 +243,7 @@ def run(ctx) -> None:
             elif not torque:
                 want_torque, pending_hold = True, True   # torque back on where the cables are
             elif msg.stamp_ns != held_stamp:
-                held, held_stamp, cause = _gate(ctx, bus, msg, held, held_stamp, cause, v_max, period,
+                held, held_stamp, cause = _gate(ctx, bus, msg, held, held_stamp, cause, v_max, goal_period,
                                                 timeout_ns * 1e-9)
             # ---- one bus cycle ---------------------------------------------------------------------
             t0 = time.perf_counter()
@@ -249,6 +266,7 @@ def run(ctx) -> None:
                     ctx.count("torque_on" if torque else "torque_off")
                     log.warning("torque %s on request", "on" if torque else "off")
                 bus.write_ticks(held)
+                written_ns = now_ns()
                 reading = bus.read()
             except MotorFault as exc:
                 reading, fault = exc.reading, exc
@@ -289,11 +307,16 @@ def run(ctx) -> None:
                 state_pub.put(stamp_ns=reading.stamp_ns, position_m=reading.l2,
                               velocity_mps=reading.velocity_mps, current_A=reading.current_A,
                               error_bits=[int(b) for b in reading.error_bits],
-                              torque=bool(torque and not any(reading.error_bits)))
+                              torque=bool(torque and not any(reading.error_bits)),
+                              goal_stamp_ns=held_stamp, written_ns=written_ns)
                 ctx.count("cycles")
                 if ctx.counters["cycles"] % STATS_EVERY == 0:
                     _update_counters(ctx, bus, stats, rate)
-            rate.sleep(ctx.stop)
+            if event_driven:
+                # the next cycle at the next goal, or one period after this cycle's start at the latest
+                n_goals = goals.wait_received(n_goals, t_cycle + period - time.monotonic())
+            else:
+                rate.sleep(ctx.stop)
     finally:
         _update_counters(ctx, bus, stats, None)
         log.info("exit (%s): %s", on_exit,

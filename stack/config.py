@@ -386,6 +386,8 @@ ROBOT_SCHEMA: dict = {
                                                              4000000, 4500000)),
             "rate_hz": _positive("bus cycle rate"),
             "goal_timeout_ms": _positive("hold the last goal when no new goal came for this long"),
+            "event_driven": Field("bool", "write each new goal on the bus as it arrives (with the control's "
+                                  "event mode), and at the latest every 1/rate_hz", required=False, default=False),
             "on_exit": Field("str", "on shutdown keep torque on (hold) or turn it off", choices=("hold", "torque_off")),
             "retries": Field("int", "retries of a failed bus transaction", min=0, max=10),
             "position_p_gain": Field("int", "Position P Gain register (addr 84)", min=0, max=16383),

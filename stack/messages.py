@@ -218,6 +218,9 @@ WINCH_STATE = Schema("WinchState", 1, (
     F("current_A", "array", "n", unit="A"),
     F("error_bits", "list", item="int", max_len=32, doc="Hardware Error Status byte of each motor"),
     F("torque", "bool", doc="torque enabled on all motors"),
+    F("goal_stamp_ns", "int", required=False, **_STAMP,
+      doc="stamp_ns of the WinchGoal written on the bus in this cycle (absent while holding)"),
+    F("written_ns", "int", required=False, **_STAMP, doc="wall time the cycle's Goal Position write completed"),
 ), doc="Present state of the winches read from the Dynamixel bus.")
 
 CONTROL_STATUS = Schema("ControlStatus", 1, (

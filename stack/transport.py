@@ -452,6 +452,16 @@ class Latest:
                 return None
             return self._last.msg
 
+    def wait_received(self, count: int, timeout_s: float) -> int:
+        """Block until more than ``count`` valid messages have arrived in all (or ``timeout_s`` passed);
+        return the number received. Unlike :meth:`wait_new` nothing that arrived since ``count`` was
+        read is missed, whatever its ``seq`` (a restarted publisher counts from 0 again)."""
+        if self.polled:
+            raise RuntimeError("wait_received needs a callback subscriber (polled=False)")
+        with self._cond:
+            self._cond.wait_for(lambda: self.received > count, max(0.0, timeout_s))
+            return self.received
+
     def close(self):
         """Undeclare the subscriber (``Subscriber.undeclare()``)."""
         try:

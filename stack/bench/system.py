@@ -2,8 +2,9 @@
 
 Two stacks run one after the other, each on a private copy of configs/pisaro2.toml (free loopback
 ports, its own run dir and router endpoint): first with ``[services.control] event_mode = true`` (control
-ticks on each new pose), then as shipped (``event_mode = false``: control on its 100 Hz Rate), which is
-what ``cdpr up --config configs/pisaro2.toml --sim`` runs. In each:
+ticks on each new pose) and ``[services.winch] event_driven = true`` (each goal written as it arrives),
+then as shipped (control on its 100 Hz Rate, the winch service on its 200 Hz Rate), which is what
+``cdpr up --config configs/pisaro2.toml --sim`` runs. In each:
 
 1. after start-up, with control holding, CPU of each service process (and its child processes) over a
    window, from ``utime + stime`` of ``/proc/<pid>/stat``, and its RSS (``VmRSS`` of ``/proc/<pid>/status``);
@@ -11,9 +12,9 @@ what ``cdpr up --config configs/pisaro2.toml --sim`` runs. In each:
    matches each goal to the newest pose published before the goal's tick started (the goal message does
    not carry the frame it was computed from). Measured, per matched goal: exposure (Pose.stamp_ns, the
    frame's exposure) -> pose published (Pose.latency_s), pose published -> control tick start (the
-   goal's stamp_ns), and exposure -> goal received by a subscriber process (the bench, standing in for
-   the winch service). Goal -> bus write is not measured: the winch service applies the latest goal on
-   its own ``[services.winch].rate_hz`` Rate (200 Hz: 0 to 5 ms more, 2.5 ms on average).
+   goal's stamp_ns), exposure -> goal received by a subscriber process (the bench), and exposure -> the
+   goal written on the bus (WinchState.goal_stamp_ns / written_ns: the winch service's own record of
+   when each goal's Goal Position write completed), the end-to-end figure.
 """
 
 from __future__ import annotations
@@ -63,6 +64,10 @@ def private_config(directory: Path, event_mode: bool, base: str = "pisaro2") -> 
     text, n = re.subn(r"^event_mode = \w+", f"event_mode = {'true' if event_mode else 'false'}", text, flags=re.M)
     if n != 1:
         raise RuntimeError("configs/pisaro2.toml: no [services.control] event_mode line to substitute")
+    text, n = re.subn(r"^(goal_timeout_ms = .*)$", lambda m: m.group(1) + f"\nevent_driven = "
+                      f"{'true' if event_mode else 'false'}", text, count=1, flags=re.M)
+    if n != 1:
+        raise RuntimeError("configs/pisaro2.toml: no [services.winch] goal_timeout_ms line to add event_driven to")
     path = directory / f"{base}-{'event' if event_mode else 'polled'}.toml"
     path.write_text(text)
     return path
@@ -133,6 +138,29 @@ class _Recorder:
         with self.lock:
             self.items.append((int(rec.msg.stamp_ns), rec.recv_ns, rec.msg.mode))
 
+    def written(self, rec):
+        m = rec.msg
+        if m.goal_stamp_ns is not None and m.written_ns is not None:
+            with self.lock:
+                self.items.append((int(m.goal_stamp_ns), int(m.written_ns)))
+
+
+def _bus_latencies(poses, written, max_gap_ns: int) -> np.ndarray:
+    """Exposure -> Goal Position written on the bus (s), per goal the winch service wrote (its first
+    write of it), matched like :func:`_latencies` through the goal's stamp."""
+    poses = sorted(poses, key=lambda p: p[1])
+    pub = [p[1] for p in poses]
+    first: dict[int, int] = {}
+    for g_stamp, w_ns in written:
+        first.setdefault(g_stamp, w_ns)
+    out = []
+    for g_stamp, w_ns in first.items():
+        k = bisect.bisect_right(pub, g_stamp) - 1
+        if k < 0 or g_stamp - pub[k] > max_gap_ns or not poses[k][3]:
+            continue
+        out.append((w_ns - poses[k][0]) * 1e-9)
+    return np.array(out)
+
 
 def _latencies(poses, goals, max_gap_ns: int):
     """Per matched goal (s): exposure->pose publish, pose publish->tick, exposure->goal received, tick->goal
@@ -166,10 +194,12 @@ def _one_stack(cfg: Path, cpu_window_s: float, e2e_window_s: float, log) -> dict
     try:
         st.start(wait_alive_s=90.0)
         with transport.open_session(zenoh_config_for(r, "monitor")) as s:
-            poses, goals = _Recorder(), _Recorder()
+            poses, goals, wrote = _Recorder(), _Recorder(), _Recorder()
             sp = transport.Latest(s, messages.pose(r.name), messages.POSE, dims=dims, on_message=poses.pose)
             sg = transport.Latest(s, messages.winch_goal(r.name), messages.WINCH_GOAL, dims=dims,
                                   on_message=goals.goal)
+            sw = transport.Latest(s, messages.winch_state(r.name), messages.WINCH_STATE, dims=dims,
+                                  on_message=wrote.written)
             status = transport.Latest(s, messages.control_status(r.name), messages.CONTROL_STATUS, dims=dims)
             if sp.wait_new(timeout_s=60.0) is None or sg.wait_new(timeout_s=60.0) is None:
                 raise RuntimeError("no pose or winch goal from the stack")
@@ -187,15 +217,16 @@ def _one_stack(cfg: Path, cpu_window_s: float, e2e_window_s: float, log) -> dict
                     running = got is not None and got.mode == "dvs"
                 if running:
                     break
-            with poses.lock, goals.lock:
+            with poses.lock, goals.lock, wrote.lock:
                 poses.items.clear()
                 goals.items.clear()
+                wrote.items.clear()
             time.sleep(e2e_window_s)
-            with poses.lock, goals.lock:
-                P, G = list(poses.items), list(goals.items)
+            with poses.lock, goals.lock, wrote.lock:
+                P, G, Wr = list(poses.items), list(goals.items), list(wrote.items)
             last = status.get()
             cmd.put(mode="", action="hold", args={})
-            for sub in (sp, sg, status):
+            for sub in (sp, sg, sw, status):
                 sub.close()
             cmd.close()
     except BaseException:
@@ -209,7 +240,8 @@ def _one_stack(cfg: Path, cpu_window_s: float, e2e_window_s: float, log) -> dict
     pubs = np.sort([p[1] for p in P])
     gap = float(np.median(np.diff(pubs))) if len(pubs) > 2 else 1e9 / cam_rate
     lat = _latencies(P, G, max_gap_ns=int(2 * max(gap, 1e9 / cam_rate)))
-    return {"usage": usage, "lat": lat, "poses": len(P), "goals": len(G), "running": running,
+    bus = _bus_latencies(P, Wr, max_gap_ns=int(2 * max(gap, 1e9 / cam_rate)))
+    return {"usage": usage, "lat": lat, "bus": bus, "poses": len(P), "goals": len(G), "running": running,
             "position": sum(g[2] == "position" for g in G),
             "hold_cause": "" if last is None else last.hold_cause}
 
@@ -229,14 +261,22 @@ def run_stacks(cpu_window_s: float = 10.0, e2e_window_s: float = 5.0, log=print)
         return s + (f", DVS then held: {d['hold_cause']}" if d["hold_cause"] else ", DVS running")
 
     note = (f"over {e2e_window_s:g} s; event mode: {state(ev)}; baseline: {state(po)}. Goal matched to the "
-            "newest pose published before its tick; goal -> bus write not included (winch Rate, +0..5 ms)")
-    base = "same stack with event_mode = false (control on its 100 Hz Rate)"
+            "newest pose published before its tick")
+    base = ("same stack with event_mode = false (control on its 100 Hz Rate, the winch service on its "
+            "200 Hz Rate)")
+    wnote = (f"event mode: control ticks on each pose, the winch service writes each goal as it arrives "
+             f"([services.winch].event_driven); {len(ev['bus'])} goals written, baseline {len(po['bus'])}; "
+             "WinchState.written_ns minus the exposure stamp of the goal's pose")
+    figs.append(figure("e2e.exposure_to_bus_median", "exposure -> winch goal written on the bus, event mode, median",
+                       median(ev["bus"] * 1e6), "us", base, median(po["bus"] * 1e6), "<= 1000", wnote))
+    figs.append(figure("e2e.exposure_to_bus_p99", "exposure -> winch goal written on the bus, event mode, p99",
+                       p99(ev["bus"] * 1e6), "us", base, p99(po["bus"] * 1e6), "<= 2000", wnote))
     col = lambda a, i: a[:, i] if a.size else []          # noqa: E731
     for key, name, i, f, target in (
             ("e2e.exposure_to_goal_median", "exposure -> winch goal received by a subscriber process, median",
-             2, median, "<= 1000"),
+             2, median, None),
             ("e2e.exposure_to_goal_p99", "exposure -> winch goal received by a subscriber process, p99",
-             2, p99, "<= 2000"),
+             2, p99, None),
             ("e2e.exposure_to_pose_median", "exposure -> pose published (Pose.latency_s), median", 0, median, None),
             ("e2e.pose_to_tick_median", "pose published -> control tick start (goal stamp_ns), median",
              1, median, None),

@@ -7,6 +7,7 @@ EStop messages and watches WinchState and the service's status counters.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -129,14 +130,24 @@ class Stack:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
+    with _winch_service(tmp_path_factory.mktemp("winch")) as s:
+        yield s
+
+
+@contextlib.contextmanager
+def _winch_service(tmp, replace=None):
+    """The winch service against the emulator; ``replace`` maps lines of the config to new text."""
     from sim.dynamixel.server import BusServerProcess
     from stack import robot as robot_mod
     from services.common import zenoh_config_for
 
-    tmp = tmp_path_factory.mktemp("winch")
     run_dir = tmp / "run"
     run_dir.mkdir()
     cfg_path = write_config(tmp, run_dir)
+    for old, new in (replace or {}).items():
+        text = cfg_path.read_text()
+        assert text.count(old) == 1, old
+        cfg_path.write_text(text.replace(old, new))
     robot = robot_mod.load(cfg_path)
     log_path = tmp / "winch.log"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -245,3 +256,37 @@ def test_sigterm_exits_zero_and_leaves_torque_on(stack):
     assert stack.proc.wait(5) == 0, stack.log()
     assert stack.emulator.command("read", id=1, name="Torque_Enable") == 1  # on_exit = "hold"
     assert "exit (hold)" in stack.log()
+
+
+def test_event_driven_writes_each_goal_as_it_arrives(tmp_path):
+    """With ``event_driven`` every goal is written in a cycle of its own, although the bus rate is only
+    5 Hz: polled at that rate, 1 goal in 10 of a 50 Hz stream would reach the bus."""
+    with _winch_service(tmp_path, {"rate_hz = 200.0\ngoal_timeout_ms = 50.0\n":
+                                   "rate_hz = 5.0\ngoal_timeout_ms = 50.0\nevent_driven = true\n"}) as s:
+        cfg = s.robot.config["services"]["winch"]
+        assert cfg["event_driven"] is True
+        start = s.position()
+        written = {}
+        states = []
+        sub = transport.Latest(s.session, messages.winch_state(s.robot.name), messages.WINCH_STATE,
+                               dims={"n": 3}, on_message=lambda rec: states.append(rec.msg))
+        try:
+            sent = []
+            for k in range(50):
+                stamp = now_ns()
+                s.goal.put(stamp_ns=stamp, l2=[float(x) for x in start + 0.0002 * k * np.array([1, -1, 1])],
+                           mode="position")
+                sent.append(stamp)
+                time.sleep(0.02)
+            time.sleep(0.3)
+        finally:
+            sub.close()
+        for m in states:
+            if m.goal_stamp_ns is not None:
+                written[int(m.goal_stamp_ns)] = int(m.written_ns)
+        got = [t for t in sent if t in written]
+        print(f"\nevent-driven winch: {len(got)} of {len(sent)} goals written, each in its own cycle "
+              f"(bus rate {cfg['rate_hz']:g} Hz)")
+        assert cfg["rate_hz"] == 5.0
+        assert len(got) >= 0.9 * len(sent), (len(got), s.log())
+        assert all(written[t] >= t for t in got)          # written after it was stamped

@@ -41,7 +41,7 @@ def test_private_config_sets_event_mode_ports_and_run_dir(tmp_path):
     path = system.private_config(tmp_path, event_mode=True)
     r = robot_mod.load(path)
     svc = r.config["services"]
-    assert svc["control"]["event_mode"] is True
+    assert svc["control"]["event_mode"] is True and svc["winch"]["event_driven"] is True
     assert svc["run_dir"] == str(tmp_path / "run")
     assert all(not ep.endswith(":7451") for ep in svc["endpoints"].values())
     assert system.private_config(tmp_path, event_mode=False).read_text().count("event_mode = false") == 1
