@@ -7,7 +7,11 @@ Pipeline (planar robots; PiSaRo2, begey2019 section V-C):
    at ``[services.imu].address`` checks WHO_AM_I and is configured from the robot's ``[imu]`` section.
 2. Gyro bias: :data:`BIAS_WINDOW_S` of samples while the platform is still (:func:`check_still`); a window
    with too much motion is reported (log, ``bias_not_still`` counter) and retried, at most
-   :data:`BIAS_ATTEMPTS` times, then the service fails (exit 1) rather than run on a wrong bias.
+   :data:`BIAS_ATTEMPTS` times, then the service fails (exit 1) rather than run on a wrong bias. A
+   restarted service (a crash, systemd's restart) finds the robot swaying on its cables after the hold:
+   after :data:`REUSE_AFTER_ATTEMPTS` windows it reuses the calibration its previous run stored in
+   ``<run_dir>/imu-calibration.json`` if that is younger than :data:`CALIBRATION_MAX_AGE_S`
+   (``calibration_reused`` counter).
 3. Read loop at ``[imu].rate_hz`` on absolute deadlines (:class:`stack.clock.Rate`): one 14-byte burst
    read per tick, stamped with the wall-clock midpoint of the read, rotated by :data:`MOUNTING_ROTATION`
    into the IMU convention of :mod:`stack.estimation` (x = platform x, y = platform z, z out of plane).
@@ -36,6 +40,7 @@ Faults
 from __future__ import annotations
 
 import collections
+import json
 import logging
 import math
 import sys
@@ -71,6 +76,11 @@ BIAS_WINDOW_S = 0.5
 """Length of the still window the gyro bias is averaged over, s."""
 BIAS_ATTEMPTS = 20
 """Windows tried before giving up on a still start."""
+REUSE_AFTER_ATTEMPTS = 3
+"""Still windows tried before a restarted service reuses the calibration of its previous run."""
+CALIBRATION_MAX_AGE_S = 3600.0
+"""A stored calibration (``<run_dir>/imu-calibration.json``) older than this is not reused (s): the gyro
+bias drifts with temperature. The run dir is cleared at boot (/run), so a power cycle calibrates anew."""
 GYRO_STILL_STD_RPS = 0.01
 """Largest gyro standard deviation (any axis) of a still window, rad/s (sensor noise ~ 1e-3)."""
 ACCEL_STILL_STD_MPS2 = 0.2
@@ -367,6 +377,38 @@ def _source_kind(ctx: ServiceContext) -> str:
     return str(ctl.get("velocity_source", "imu"))
 
 
+def _calibration_path(ctx):
+    return ctx.run_dir / "imu-calibration.json"
+
+
+def _store_calibration(ctx, bias, g_meas: float) -> None:
+    """Keep the gyro bias and the measured gravity for a restart of this service (atomic replace)."""
+    path = _calibration_path(ctx)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"gyro_bias_rps": [float(b) for b in bias], "gravity_mps2": float(g_meas),
+                                   "time_s": time.time()}))
+        tmp.replace(path)
+    except OSError as exc:
+        ctx.log.warning("cannot store the IMU calibration in %s: %s", path, exc)
+
+
+def _stored_calibration(ctx):
+    """(bias, gravity, age s) of the previous run's calibration, or None (missing, unreadable, too old)."""
+    path = _calibration_path(ctx)
+    try:
+        data = json.loads(path.read_text())
+        bias = tuple(float(b) for b in data["gyro_bias_rps"])
+        g = float(data["gravity_mps2"])
+        age = time.time() - float(data["time_s"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if len(bias) != 3 or not all(math.isfinite(v) for v in (*bias, g, age)) or not 0.0 <= age <= CALIBRATION_MAX_AGE_S:
+        return None
+    return bias, g, age
+
+
 def run(ctx: ServiceContext) -> None:
     """Configure the IMU, estimate the gyro bias, then sample, estimate and publish until ``ctx.stop``."""
     where = ctx.robot.source
@@ -446,8 +488,20 @@ def run(ctx: ServiceContext) -> None:
                 break
             ctx.count("bias_not_still")
             ctx.log.warning("gyro bias: platform not still (%s), attempt %d/%d", reason, attempt, BIAS_ATTEMPTS)
+            if attempt >= REUSE_AFTER_ATTEMPTS:
+                stored = _stored_calibration(ctx)
+                if stored is not None:
+                    # a restart while the robot sways on its cables (lightly damped modes): the bias of the
+                    # previous run of this service, on the same sensor, minutes ago
+                    bias, g_meas, age = stored
+                    ctx.count("calibration_reused")
+                    ctx.log.warning("gyro bias: reusing the calibration of %.0f s ago (the platform is not still)",
+                                    age)
+                    break
         if bias is None:
             raise DeviceFault(f"gyro bias: no still window of {BIAS_WINDOW_S} s in {BIAS_ATTEMPTS} attempts")
+        if not ctx.counters.get("calibration_reused"):
+            _store_calibration(ctx, bias, g_meas)
         ctx.log.info("gyro bias %.5f %.5f %.5f rad/s, |f| %.4f m/s^2, rate %.1f Hz, source %s",
                      *bias, g_meas, rate_set, kind)
         src = VelocitySource(kind, rate_set, float(imu["highpass_cutoff_Hz"]), g_meas)

@@ -339,10 +339,17 @@ def test_imu_bias_step_is_flagged_and_the_control_holds(tmp_path):
 
 
 # ------------------------------------------------------------------ Dynamixel bus
-def _motor_goal_check(r: DeviceRig, t0_ns: int, t1_ns: int) -> tuple[float, float, int]:
+GOAL_GAP_NS = 30_000_000
+"""A gap of more than this between the control goals this test received (3 control periods) means the
+test's own subscription lost some (zenoh drops express samples to a stalled subscriber): the motor goals
+right after it cannot be judged and are counted apart."""
+
+
+def _motor_goal_check(r: DeviceRig, t0_ns: int, t1_ns: int) -> tuple[float, float, int, int]:
     """Every Goal Position the emulated motors held in [t0, t1), against the position goals the control sent
     in the second before it: (largest excursion (m) outside their per-cable range, largest distance (m,
-    worst cable) to the nearest of them, number of motor goals checked).
+    worst cable) to the nearest of them, number of motor goals checked, number not judged because the
+    test missed control goals just before them, see `GOAL_GAP_NS`).
 
     The winch service applies control goals, or moves towards one at its speed limit (a clamped goal, on
     the segment from its last goal to the new one), so a right goal lies in the range of the recent control
@@ -351,18 +358,22 @@ def _motor_goal_check(r: DeviceRig, t0_ns: int, t1_ns: int) -> tuple[float, floa
     goals = [(st, l2) for _, st, l2, mode in r.goals.snapshot() if mode == "position"]
     stamps = np.array([st for st, _ in goals])
     L2 = np.array([l2 for _, l2 in goals])
-    outside, nearest, k = 0.0, 0.0, 0
+    outside, nearest, k, skipped = 0.0, 0.0, 0, 0
     for t, ticks, _, _ in r.motors.log.snapshot():
         if not t0_ns <= t < t1_ns:
             continue
         lo, hi = np.searchsorted(stamps, t - 1_000_000_000), np.searchsorted(stamps, t)
+        recent = stamps[np.searchsorted(stamps, t - 100_000_000):hi]
+        if len(recent) and np.diff(np.append(recent, t)).max() > GOAL_GAP_NS:
+            skipped += 1
+            continue
         cand = L2[lo:hi] if hi > lo else L2[max(0, hi - 1):hi]
         l2 = r.ticks_to_l2(ticks)
         out = np.maximum(cand.min(axis=0) - l2, l2 - cand.max(axis=0)).max() - r.m_per_tick
         outside = max(outside, float(out))
         nearest = max(nearest, float(np.abs(cand - l2).max(axis=1).min()))
         k += 1
-    return outside, nearest, k
+    return outside, nearest, k, skipped
 
 
 def test_dynamixel_replies_corrupted_10_percent(tmp_path):
@@ -395,7 +406,7 @@ def test_dynamixel_replies_corrupted_10_percent(tmp_path):
         r.sim_fault("dynamixel", "none")
         rate_during = r.state_rate(t_on + 200_000_000, t_off)
         cycles_before, cycles_during = r.cycle_rate(t_b, t_on), r.cycle_rate(t_on, t_off)
-        outside, nearest, checked = _motor_goal_check(r, t_on, t_off)
+        outside, nearest, checked, unjudged = _motor_goal_check(r, t_on, t_off)
         d = {k: w1.get(k, 0) - w0.get(k, 0) for k in ("bus_retries", "bus_crc_errors", "bus_timeouts",
                                                        "bus_failures", "cycles", "goals_applied", "goal_jump",
                                                        "goal_clamped", "goal_stale", "goal_invalid")}
@@ -407,11 +418,13 @@ def test_dynamixel_replies_corrupted_10_percent(tmp_path):
               f"{cycles_before:.0f} Hz), received here at {rate_during:.0f} Hz (before {rate_before:.0f} Hz), longest "
               f"gap {_ms(gaps.max()):.1f} ms; goals applied {d['goals_applied']}, refused jumps "
               f"{d['goal_jump']}, clamped {d['goal_clamped']}, stale {d['goal_stale']}, invalid {d['goal_invalid']}; "
-              f"{checked} motor goals checked: at most {1e3 * max(outside, 0.0):.3f} mm outside the range of the control "
+              f"{checked} motor goals checked ({unjudged} not judged: this test missed control goals before them): at most "
+                  f"{1e3 * max(outside, 0.0):.3f} mm outside the range of the control "
               f"goals, {1e3 * nearest:.3f} mm from the nearest one; control "
               + (f"held (and re-armed {len(restarts)} time(s)): {holds}" if holds else "ran on"))
         assert d["bus_retries"] > 0 and d["bus_crc_errors"] > 0
-        assert checked > 50 and outside <= 0.0, "a motor holds a goal outside those the control sent"
+        assert checked > 50 and unjudged <= checked // 4, (checked, unjudged)
+        assert outside <= 0.0, "a motor holds a goal outside those the control sent"
         period = 1.0 / r.robot.config["services"]["winch"]["rate_hz"]
         assert nearest < JUMP_FACTOR * max_goal_step_m(r.robot.winch.max_cable_speed_mps, period)
         assert d["goal_jump"] == 0 and d["goal_invalid"] == 0

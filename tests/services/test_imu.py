@@ -439,3 +439,28 @@ if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "serve":
         sys.exit(_serve(sys.argv[2]))
     sys.exit("usage: python -m tests.services.test_imu serve SOCKET_PATH")
+
+
+def test_stored_calibration_is_reused_only_when_fresh_and_valid(tmp_path):
+    import json
+    import time as _time
+    from types import SimpleNamespace
+
+    from services import imu
+
+    ctx = SimpleNamespace(run_dir=tmp_path / "run", log=SimpleNamespace(warning=lambda *a: None))
+    assert imu._stored_calibration(ctx) is None                       # nothing stored yet
+    imu._store_calibration(ctx, (0.001, -0.002, 0.003), 9.79)
+    bias, g, age = imu._stored_calibration(ctx)
+    assert bias == (0.001, -0.002, 0.003) and g == 9.79 and 0.0 <= age < 60.0
+    path = tmp_path / "run" / "imu-calibration.json"
+    data = json.loads(path.read_text())
+    data["time_s"] = _time.time() - imu.CALIBRATION_MAX_AGE_S - 1.0
+    path.write_text(json.dumps(data))
+    assert imu._stored_calibration(ctx) is None                       # too old: calibrate anew
+    data["time_s"] = _time.time()
+    data["gyro_bias_rps"] = [float("nan"), 0.0, 0.0]
+    path.write_text(json.dumps(data))
+    assert imu._stored_calibration(ctx) is None                       # not finite
+    path.write_text("{broken")
+    assert imu._stored_calibration(ctx) is None
