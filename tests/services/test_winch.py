@@ -172,7 +172,7 @@ def test_state_follows_goals(stack):
     delta = np.array([0.010, -0.010, 0.005])
     for k in range(1, 11):  # 1 mm steps: below the step limit (2.4 mm per bus cycle)
         stack.follow(start + delta * k / 10)
-    final = stack.follow(start + delta)
+    final = stack.follow(start + delta, tol=0.0)     # settled: within a tick (the rounding of the goal)
     np.testing.assert_allclose(final, start + delta, atol=M_PER_TICK)
     ticks = [stack.emulator.command("read", id=i, name="Goal_Position") for i in (1, 2, 3)]
     assert ticks == [round(d / M_PER_TICK) for d in delta]
