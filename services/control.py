@@ -11,8 +11,11 @@ State machine
   it; ``pause``/``resume`` freeze and release the trajectory clock; ``stop`` returns to hold.
 - Any doubt ends in HOLD with a cause (stale or invalid pose/velocity/winch state, a dead service, an
   e-stop, a failing law, an infeasible or non-finite goal, too large a tracking error, a cable whose tension
-  estimated from its elongation is beyond the bound or that is slack, ``[control.limits]``): the winch goals
-  freeze where they were last sent (the winches hold the robot there) and the service disarms. Leaving hold needs an explicit ``arm``.
+  estimated from its elongation is beyond the bound or that is slack, ``[control.limits]``; a velocity the
+  IMU service flags as doubtful, a motor reporting a hardware error, a lost teleop service while
+  teleoperating): the winch goals
+  freeze where they were last sent (the winches hold the robot there) and the service disarms. Leaving
+  hold needs an explicit ``arm``.
 - Winch goals never move faster than the winch speed limit (``stack.safety.limit_goal_step``), so a mode
   change cannot make the robot jump. Set-points obey ``[control.limits]``: a trajectory beyond the
   velocity or acceleration limits is refused before motion starts; the teleoperation velocity is clipped

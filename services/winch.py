@@ -34,8 +34,10 @@ until a Reboot instruction, e-Manual "Shutdown"). The service then
   reboot is never automatic: on the robot it is done with the cable braked or unloaded), then brings
   each one back holding where it is (gains rewritten, Goal Position = Present Position, torque on).
   A motor whose position after the reboot is more than half a turn from the one before (a lost
-  multi-turn count) is not trusted: the e-stop is raised again. The control still needs an ``arm``. On exit the motors hold (torque on) or turn torque off, as
-``[services.winch].on_exit`` says. With ``--sim`` the bus is the simulator's pty ``run_dir/dynamixel``.
+  multi-turn count) is not trusted: the e-stop is raised again. The control still needs an ``arm``.
+
+On exit the motors hold (torque on) or turn torque off, as ``[services.winch].on_exit`` says. With
+``--sim`` the bus is the simulator's pty ``run_dir/dynamixel``.
 
     python -m services.winch --config configs/pisaro2.toml [--sim]
 """
