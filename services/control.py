@@ -117,6 +117,7 @@ class Controller:
             return f"refused: {e}"
         self.law = law
         self.mode = mode
+        self.tension_watch.reset()
         self.traj = getattr(law, "trajectory", None)
         if l2 is not None:
             self.last_goal = np.array(l2, float)     # ramp from where the winches are now
@@ -234,8 +235,15 @@ class Controller:
             return (None if goal is None else goal.copy()), "hold"
         t = (self.paused_at if self.paused_at is not None else now) - self.t0
         if self.mode == "teleop":            # the operator's velocity reaches its set-point at the limits
-            v_cmd = m.teleop if m.teleop is not None else np.zeros(self.robot.dof)
-            v_prev = self.teleop_v if self.teleop_v is not None else np.zeros(self.robot.dof)
+            dof = self.robot.dof
+            v_cmd = m.teleop if m.teleop is not None else np.zeros(dof)
+            if self.paused_at is not None:   # nothing moves while paused: resume starts from rest
+                self.teleop_v, v_cmd = None, np.zeros(dof)
+            law_max = getattr(self.law, "max_velocity", None)
+            if law_max is not None:          # the law's own clip first: the ramp's state is what is applied
+                vmax = np.asarray(law_max, float) * (self.law.turbo if getattr(self.law, "turbo_on", False) else 1.0)
+                v_cmd = np.clip(np.asarray(v_cmd, float), -vmax, vmax)
+            v_prev = self.teleop_v if self.teleop_v is not None else np.zeros(dof)
             v, limited = safety.ramp_velocity(v_prev, v_cmd, self.limits, min(max(dt, 0.0), 0.05))
             self.teleop_v = v
             self.setpoint_limited += int(limited)

@@ -505,9 +505,12 @@ def run(ctx: ServiceContext) -> None:
         ctx.log.info("gyro bias %.5f %.5f %.5f rad/s, |f| %.4f m/s^2, rate %.1f Hz, source %s",
                      *bias, g_meas, rate_set, kind)
         src = VelocitySource(kind, rate_set, float(imu["highpass_cutoff_Hz"]), g_meas)
-        mean_f = [sum(s.accel_mps2[i] for s in window) / len(window) for i in range(2)]
         detector = BiasStepDetector(gyro_quiet_rps=math.inf)     # world frame: no rotation gate
-        detector.reset(planar_specific_force_to_world(src.theta, mean_f[0], mean_f[1], g_meas))
+        if ctx.counters.get("calibration_reused") or not window:
+            detector.reset()      # a swaying (or empty) window is no reference: the detector takes its own
+        else:
+            mean_f = [sum(s.accel_mps2[i] for s in window) / len(window) for i in range(2)]
+            detector.reset(planar_specific_force_to_world(src.theta, mean_f[0], mean_f[1], g_meas))
         ctx.counters.update(samples=0, bus_errors=ctx.counters.get("bus_errors", 0), overruns=0, bias_steps=0)
         ctx.ready()
 

@@ -40,6 +40,20 @@ def _shm_segments(pid: int) -> set[str]:
         return set()
 
 
+def _mapped_elsewhere(path: str, exclude: int) -> bool:
+    """Whether a live process other than ``exclude`` maps ``path``."""
+    for d in os.listdir("/proc"):
+        if not d.isdigit() or int(d) == exclude:
+            continue
+        try:
+            with open(f"/proc/{d}/maps") as f:
+                if any(path in ln for ln in f):
+                    return True
+        except OSError:
+            continue
+    return False
+
+
 def _die_with_parent() -> None:
     try:
         import ctypes
@@ -142,11 +156,13 @@ class Stack:
             time.sleep(0.01)
         for name, p in live.items():
             if p.poll() is None:
-                segments = _shm_segments(p.pid)     # everybody else is gone or killed too: nobody needs them
+                segments = _shm_segments(p.pid)
                 self.log(f"[up] {name} did not stop in time: killed")
                 p.kill()
                 p.wait(timeout=2.0)
-                for path in segments:
+                # only what nobody else maps: a segment another live process (a producer outside this
+                # stack, a monitor) still uses stays
+                for path in (s for s in segments if not _mapped_elsewhere(s, p.pid)):
                     try:
                         os.unlink(path)
                         self.log(f"[up] removed {path} of {name}")

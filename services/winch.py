@@ -253,10 +253,17 @@ def run(ctx) -> None:
             try:
                 if reboot_due:
                     reboot_due = False
-                    held = _reboot_motors(ctx, bus, w, cfg, faulted, held)
-                    faulted.clear()
-                    cause = "rebooted"
-                    ctx.state = "running"
+                    held = list(held)
+                    try:
+                        _reboot_motors(ctx, bus, faulted, held)
+                    except (BusError, DeviceFault) as exc:
+                        # never again by itself: the operator sees it and releases the e-stop to retry
+                        ctx.count("reboot_failures")
+                        log.error("reboot failed: %s", exc)
+                        ctx.raise_estop(f"motor {next(iter(faulted))}: reboot failed: {exc}")
+                    if not faulted:
+                        cause = "rebooted"
+                        ctx.state = "running"
                     ctx.publish_status()
                 if pending_hold:
                     held, held_stamp = list(_read_any(bus).ticks), None
@@ -283,8 +290,6 @@ def run(ctx) -> None:
             except DeviceFault as exc:
                 ctx.count("device_errors")
                 log.warning("device error: %s", exc)
-                if faulted:         # a failed reboot: still faulted, the operator must see it again
-                    ctx.raise_estop(f"motor {next(iter(faulted))}: reboot failed: {exc}")
             stats.add(time.perf_counter() - t0)
             if reading is not None:
                 failures, estop_raised = 0, False
@@ -329,41 +334,37 @@ def run(ctx) -> None:
             log.error("closing the bus (%s) failed: %s", on_exit, e)
 
 
-def _reboot_motors(ctx, bus, w, cfg, faulted: dict, held: list) -> list:
-    """Reboot the motors in ``faulted`` and bring each back holding where it is; returns the new ``held``.
+def _reboot_motors(ctx, bus, faulted: dict, held: list) -> None:
+    """Reboot the motors in ``faulted`` and bring each back holding where it is.
 
-    The Reboot instruction clears Hardware Error Status; the XM430 restarts with its RAM defaults
-    (torque off, default gains, Goal Position = Present Position; e-Manual "Reboot"), EEPROM (ID,
-    Operating Mode, Return Delay Time) kept. Each motor is pinged until it answers (`REBOOT_WAIT_S`),
-    its gains are written again, its Goal Position set to its Present Position, then its torque turned
-    on. The other motors keep their goals.
-
-    The reboot itself is :meth:`stack.devices.dynamixel.WinchBus.reboot`; the half-turn check is this
-    service's policy.
+    The reboot itself is :meth:`stack.devices.dynamixel.WinchBus.reboot` (hardware error cleared, gains
+    and watchdog rewritten, Goal Position = Present Position), with the torque left off until this
+    service's check passes: a motor whose position after the reboot is more than half a turn from the one
+    before (a lost multi-turn count: the cable's zero is no longer known) keeps its torque off (the brake
+    holds) and stays faulted. ``held`` (the goals written every cycle) and ``faulted`` are updated in
+    place motor by motor, so a failure on one motor loses nothing of the others.
 
     Raises
     ------
     BusError
-        The motor did not answer after the reboot.
+        A motor did not answer after its reboot.
     DeviceFault
-        Its position moved by more than half a turn across the reboot (multi-turn count lost: the cable
-        zero is no longer known), or a protocol error.
+        Its position moved by more than half a turn across the reboot, or a protocol error.
     """
-    held = list(held)
     half_turn = bus.pulses_per_rev // 2
     for dxl_id in list(faulted):
         k = bus.ids.index(dxl_id)
-        before, present = bus.reboot(dxl_id, wait_s=REBOOT_WAIT_S, poll_s=REBOOT_POLL_S)
+        before, present = bus.reboot(dxl_id, wait_s=REBOOT_WAIT_S, poll_s=REBOOT_POLL_S, torque=False)
         ctx.count("reboots")
+        held[k] = present                # the goal it holds now, whatever follows
         if before is not None and abs(present - before) > half_turn:
             raise DeviceFault(f"motor {dxl_id}: position {present} after the reboot, {before} before "
-                              f"(multi-turn count lost?): re-home the winch")
-        held[k] = present
+                              f"(multi-turn count lost?): torque left off, re-home the winch")
+        bus.set_motor_torque(dxl_id, True)
+        bits = faulted.pop(dxl_id)
         ctx.counters.pop(f"fault_id{dxl_id}", None)
         ctx.log.warning("motor %d rebooted (hardware error 0x%02x cleared); holding at %d pulses (%+.1f mm)",
-                        dxl_id, faulted[dxl_id], present,
-                        0.0 if before is None else 1e3 * bus.m_per_tick * (present - before))
-    return held
+                        dxl_id, bits, present, 0.0 if before is None else 1e3 * bus.m_per_tick * (present - before))
 
 
 def _read_any(bus):

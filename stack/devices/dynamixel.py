@@ -441,14 +441,16 @@ class WinchBus:
             return None
         return max(1, min(127, math.ceil(float(self._watchdog_s) / xm430.BUS_WATCHDOG_S_PER_UNIT)))
 
-    def reboot(self, dxl_id: int, wait_s: float = 2.0, poll_s: float = 0.02) -> tuple[int | None, int]:
+    def reboot(self, dxl_id: int, wait_s: float = 2.0, poll_s: float = 0.02,
+               torque: bool | None = None) -> tuple[int | None, int]:
         """Reboot one motor (clears its Hardware Error Status) and bring it back holding where it is.
 
         The XM430 restarts with its RAM defaults (e-Manual "Reboot": torque off, default gains, Goal
         Position = Present Position, Bus Watchdog off); EEPROM (ID, Operating Mode, Return Delay Time) is
         kept. The motor is pinged until it answers (``wait_s``), its gains and bus watchdog are written
-        again, its Goal Position set to its Present Position and, if the bus had torque on, its torque
-        turned on. The other motors are not touched.
+        again, its Goal Position set to its Present Position and its torque turned on if ``torque`` says so
+        (None: as the rest of the bus). The other motors are not touched. A caller that first checks
+        where the motor came back passes ``torque=False`` and then calls :meth:`set_motor_torque`.
 
         Returns
         -------
@@ -488,10 +490,14 @@ class WinchBus:
         self._write(dxl_id, "Goal_Position", present)
         self._goal_ticks[dxl_id] = present
         self._writer.changeParam(dxl_id, list(_F_GOAL.encode(present)))
-        if self.torque:
+        if self.torque if torque is None else torque:
             self._write(dxl_id, "Torque_Enable", 1)
         self._errors[dxl_id] = 0
         return before, present
+
+    def set_motor_torque(self, dxl_id: int, on: bool) -> None:
+        """Torque Enable of one motor."""
+        self._write(int(dxl_id), "Torque_Enable", 1 if on else 0)
 
     def set_torque(self, on: bool) -> None:
         """Torque Enable on every motor."""

@@ -229,3 +229,24 @@ def test_a_flagged_velocity_or_a_motor_fault_holds_a_law_that_needs_it(setup):
     ctl.start("ikc", 0.0, X, l2)
     _, mode = ctl.tick(0.0, 0.01, m, fresh(), l2, doubts={"winch": _winch_doubt(w, r)})
     assert mode == "hold" and "motor 2 hardware error" in ctl.hold_cause
+
+
+def test_teleop_ramp_state_is_what_the_law_applies_and_pause_restarts_from_rest(setup):
+    from types import SimpleNamespace
+
+    from services.control import _apply_command
+    r, ctl, X, l2 = setup
+    ctl.arm()
+    assert ctl.start("teleop", 0.0, X, l2) is None
+    law_max = float(ctl.law.max_velocity[0])
+    turbo = np.array([2.0 * law_max, 0.0, 0.0])                # the teleop service's turbo stroke
+    for k in range(40):
+        ctl.tick(0.01 * k, 0.01, Measurements(X=X, Xdot=np.zeros(3), l2=l2, teleop=turbo), fresh(), l2)
+    assert ctl.teleop_v[0] == pytest.approx(law_max)           # not twice: the release ramps from here
+    ctx = SimpleNamespace(log=SimpleNamespace(info=lambda *a: None, warning=lambda *a: None), count=lambda *_: None)
+    _apply_command(ctx, ctl, SimpleNamespace(action="pause", mode="", args={}), 0.4, X, l2)
+    ctl.tick(0.41, 0.01, Measurements(X=X, Xdot=np.zeros(3), l2=l2, teleop=turbo), fresh(), l2)
+    assert np.all(ctl.teleop_v == 0.0)                         # paused: at rest
+    _apply_command(ctx, ctl, SimpleNamespace(action="resume", mode="", args={}), 0.42, X, l2)
+    ctl.tick(0.43, 0.01, Measurements(X=X, Xdot=np.zeros(3), l2=l2, teleop=turbo), fresh(), l2)
+    assert ctl.teleop_v[0] <= ctl.limits.max_acceleration[0] * 0.01 + 1e-12   # resumes with a ramp

@@ -290,3 +290,34 @@ def test_event_driven_writes_each_goal_as_it_arrives(tmp_path):
         assert cfg["rate_hz"] == 5.0
         assert len(got) >= 0.9 * len(sent), (len(got), s.log())
         assert all(written[t] >= t for t in got)          # written after it was stamped
+
+
+def test_reboot_policy_keeps_torque_off_after_a_lost_turn_count_and_loses_no_goal():
+    from types import SimpleNamespace
+
+    from services.winch import _reboot_motors
+    from stack.errors import DeviceFault
+
+    class Bus:
+        ids, pulses_per_rev, m_per_tick = (1, 2, 3), 4096, M_PER_TICK
+
+        def __init__(self, after):
+            self.after, self.torque_on = after, []
+
+        def reboot(self, dxl_id, wait_s, poll_s, torque):
+            assert torque is False                      # never on before the check
+            return 100, self.after[dxl_id]
+
+        def set_motor_torque(self, dxl_id, on):
+            self.torque_on.append((dxl_id, on))
+
+    counters = {}
+    ctx = SimpleNamespace(count=lambda n: counters.__setitem__(n, counters.get(n, 0) + 1), counters={},
+                          log=SimpleNamespace(warning=lambda *a: None))
+    held, faulted = [10, 20, 30], {1: 0x20, 3: 0x20}
+    bus = Bus({1: 104, 3: 100 + 3000})               # motor 3 came back 3000 pulses away (> half a turn)
+    with pytest.raises(DeviceFault, match="motor 3.*torque left off"):
+        _reboot_motors(ctx, bus, faulted, held)
+    assert held == [104, 20, 3100]                    # both re-based where they are: no stale goal
+    assert bus.torque_on == [(1, True)]               # only the motor that passed gets its torque back
+    assert faulted == {3: 0x20} and counters["reboots"] == 2
