@@ -148,6 +148,17 @@ class Rig:
         return self.stack.stop()
 
     # ------------------------------------------------------------------ helpers
+    def restart(self, name: str) -> subprocess.Popen:
+        """Start service ``name`` again as its own program, as systemd would; its log joins the rig's."""
+        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+        p = subprocess.Popen([sys.executable, "-m", f"services.{name}", "--config", str(self.cfg), "--sim"],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                             start_new_session=True)
+        self.extra.append(p)
+        threading.Thread(target=lambda: [self.lines.append(f"[{name}2] " + ln.rstrip()) for ln in p.stdout],
+                         daemon=True).start()
+        return p
+
     def last_status(self):
         items = self.status.snapshot()
         return items[-1] if items else None
@@ -468,14 +479,8 @@ def test_winch_killed_and_restarted(tmp_path):
         assert (hold[1] - t_kill) * 1e-9 < HOLD_BOUND_S + max_age * 1e-9
         assert 0 < alive_s < ALIVE_BOUND_S
         # restart it like systemd would; the control stays holding until armed
-        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
         t_restart = time.time_ns()
-        p = subprocess.Popen([sys.executable, "-m", "services.winch", "--config", str(r.cfg), "--sim"],
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                             start_new_session=True)
-        r.extra.append(p)
-        threading.Thread(target=lambda: [r.lines.append("[winch2] " + ln.rstrip()) for ln in p.stdout],
-                         daemon=True).start()
+        p = r.restart("winch")
         assert r.watcher.wait("winch", True, 30.0), "the restarted winch service did not come up"
         assert r.wstate.wait(lambda it: it and it[-1][1] > t_restart, 30.0), "no winch state after the restart"
         up_s = (r.wstate.snapshot()[-1][1] - t_restart) * 1e-9

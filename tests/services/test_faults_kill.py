@@ -16,31 +16,15 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
-import threading
 import time
 
 import numpy as np
 
-from ..conftest import ROOT
 from .test_faults import ALIVE_BOUND_S, HOLD_BOUND_S, MAX_GOAL_MOVE_M, _ms, rig
-
 
 MAX_SWAY_M = 30e-3
 """Bound on the platform's sway (peak to peak) once the goals freeze during a slow square: the cable modes'
 damping ratio is about 0.02 (c_s = 2 N s), so a motion's excitation takes seconds to die out."""
-
-
-def _restart(r, name: str) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
-    p = subprocess.Popen([sys.executable, "-m", f"services.{name}", "--config", str(r.cfg), "--sim"],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                         start_new_session=True)
-    r.extra.append(p)
-    threading.Thread(target=lambda: [r.lines.append(f"[{name}2] " + ln.rstrip()) for ln in p.stdout],
-                     daemon=True).start()
-    return p
 
 
 def _kill(r, name: str) -> int:
@@ -74,7 +58,7 @@ def test_imu_killed_and_restarted(tmp_path):
         assert hold_ms * 1e-3 < HOLD_BOUND_S + r.robot.config["control"]["max_velocity_age_ms"] * 1e-3
         assert 0 < alive_s < ALIVE_BOUND_S
         t_restart = time.time_ns()
-        p = _restart(r, "imu")
+        p = r.restart("imu")
         assert r.watcher.wait("imu", True, 30.0), "the restarted imu service did not come up"
         st = r.status.wait(lambda it: it and it[-1][0] > t_restart + 300_000_000 and it[-1], 10.0)
         assert st[1] == "hold" and not st[2], st           # fresh data does not resume by itself
@@ -114,7 +98,7 @@ def test_control_killed_winches_hold_and_a_restarted_control_resumes_after_arm(t
         # restarted: disarmed and holding where the winches are, no step
         t_restart = time.time_ns()
         k0 = len(r.goals)
-        p = _restart(r, "control")
+        p = r.restart("control")
         assert r.watcher.wait("control", True, 30.0), "the restarted control service did not come up"
         assert r.goals.wait(lambda it: len(it) > k0 + 20, 20.0), "no goals from the restarted control"
         new = r.goals.snapshot()[k0:]

@@ -96,6 +96,15 @@ def test_occluded_led_in_tracking_falls_back_and_reports_it():
     assert tracker.detect(ren.render(X)).mode == "track"
 
 
+def tracking_at(X) -> tuple[LedFrameRenderer, LedTracker]:
+    """A renderer and a tracker that has locked on the LEDs at pose ``X`` (two frames)."""
+    ren = LedFrameRenderer(facing_plane(), SIDE)
+    tracker = LedTracker()
+    for _ in range(2):
+        assert tracker.detect(ren.render(X)).ok
+    return ren, tracker
+
+
 def tracking_state(tracker: LedTracker) -> bool:
     return tracker.tracking or tracker.roi is not None
 
@@ -123,12 +132,8 @@ def test_jumps_fall_back_to_roi_then_to_full_frame():
 @pytest.mark.parametrize("offset_px", [6, 10])
 def test_spot_inside_a_tracking_window_is_not_averaged_in(offset_px):
     # a second bright spot near LED 0: inside its window (6 px) or on the window's edge (10 px)
-    cam = facing_plane()
-    ren = LedFrameRenderer(cam, SIDE)
-    tracker = LedTracker()
     X = np.array([0.6, 0.5, 0.0])
-    for _ in range(2):
-        assert tracker.detect(ren.render(X)).ok
+    ren, tracker = tracking_at(X)
     frame = ren.render(X)
     u, v = (int(round(c)) for c in ren.led_pixels(X)[0])
     frame[v - 1 : v + 2, u + offset_px : u + offset_px + 2] = 255
@@ -283,12 +288,8 @@ def test_pose_rejects_infinite_centroids():
 
 
 def test_ring_shaped_blob_is_refused_by_tracking_and_by_the_search():
-    cam = facing_plane()
-    ren = LedFrameRenderer(cam, SIDE)
-    tracker = LedTracker()
     X = np.array([0.6, 0.5, 0.0])
-    for _ in range(2):
-        assert tracker.detect(ren.render(X)).ok
+    ren, tracker = tracking_at(X)
     frame = ren.render(X)
     u, v = (int(round(c)) for c in ren.led_pixels(X)[2])
     frame[v - 4 : v + 5, u - 4 : u + 5] = 12                 # LED 2 replaced by a thin ring
