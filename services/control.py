@@ -73,6 +73,7 @@ class Controller:
         self.traj = None                  # the running trajectory (Square), for the status
         self.events: list[str] = []       # transitions, for the log and the status
         self.tension_watch = safety.TensionWatch(robot, self.limits)
+        self._estimate_inputs = None      # (pose, free lengths) of the last holding tick with both
         self.teleop_v: np.ndarray | None = None   # the ramped teleoperation velocity set-point
         self.setpoint_limited = 0         # teleoperation commands clipped or ramped
 
@@ -189,6 +190,15 @@ class Controller:
         traj.update({f"center_{i}": float(v) for i, v in enumerate(c)})
         return {"X_ref": sq.sample(t)[0], "traj_t0_ns": int(now_w - t * 1e9), "traj": traj}
 
+    def tensions_estimate(self) -> np.ndarray:
+        """Tensions from the cables' elongation for the status: the running law's check, or (holding)
+        those of the last tick that had a fresh pose and the winch positions."""
+        if self.law is None and self._estimate_inputs is not None:
+            X, l2 = self._estimate_inputs
+            self._estimate_inputs = None
+            self.tension_watch.last = safety.estimated_tensions(self.robot, X, l2)
+        return self.tension_watch.last
+
     def required_inputs(self) -> tuple[str, ...]:
         if self.law is None:
             return ()
@@ -225,7 +235,7 @@ class Controller:
             if cause:
                 self.hold(cause, present_l2)
         elif X_est is not None and present_l2 is not None and self.limits.tension_estimate:
-            self.tension_watch.last = safety.estimated_tensions(self.robot, X_est, present_l2)   # status only
+            self._estimate_inputs = (X_est, present_l2)     # holding: computed only for the status
         if self.law is None:
             if self.held_goal is None and present_l2 is not None:
                 self.held_goal = np.array(present_l2, float)
@@ -373,7 +383,7 @@ def run(ctx: ServiceContext) -> None:
             if t_start - last_status >= 0.05:
                 last_status = t_start
                 status_pub.put(mode=ctl.mode, armed=ctl.armed, hold_cause=ctl.hold_cause, tensions=ctl.last_tau,
-                               tensions_est=ctl.tension_watch.last, clamps=ctl.clamps, overruns=rate.overruns,
+                               tensions_est=ctl.tensions_estimate(), clamps=ctl.clamps, overruns=rate.overruns,
                                period_s=period, step_s=step_s, lateness_s=info_late,
                                counters={**ctx.counters, "setpoint_limited": ctl.setpoint_limited}, stamp_ns=now_w,
                                **ctl.trajectory_status(t_start, now_w))
