@@ -14,7 +14,13 @@ description, opens the session with the endpoint plan of ``[services]`` (each se
 locator and connects to every other one; no scouting), declares the liveliness token
 ``cdpr/<robot>/alive/<service>``, publishes a ServiceStatus every half second (counters, rejected
 messages), listens to the e-stop key, turns SIGINT/SIGTERM into ``ctx.stop`` and always closes the session,
-so a service never hangs at exit. Exit status: 0 on a clean stop, 2 on a config error, 1 on a failure.
+so a service never hangs at exit.
+
+Real-time settings (``[services.realtime]``, see :func:`apply_realtime`) are applied before the session
+opens (timer slack, the PM QoS CPU latency request, inherited or held by every thread) and after it
+(SCHED_FIFO for the service's own loop thread only, never for Zenoh's threads). What was granted goes to
+the log and to the status counters ``rt_fifo_priority`` (0: none) and ``rt_cpu_latency_us`` (absent: no
+request held). Exit status: 0 on a clean stop, 2 on a config error, 1 on a failure.
 """
 
 from __future__ import annotations
@@ -32,10 +38,10 @@ from pathlib import Path
 from typing import Callable
 
 from stack import messages, transport
-from stack.clock import now_ns
+from stack.clock import CpuLatencyRequest, set_timer_slack, try_realtime
 from stack.errors import ConfigError
 
-__all__ = ["ServiceContext", "service_main", "zenoh_config_for", "SERVICES"]
+__all__ = ["ServiceContext", "service_main", "zenoh_config_for", "apply_realtime", "SERVICES"]
 
 SERVICES = ("sim", "camera", "imu", "control", "winch", "teleop")
 log = logging.getLogger("cdpr")
@@ -114,6 +120,7 @@ class ServiceContext:
         self.estop_reason = ""
         self.counters: dict[str, int] = {}
         self.state = "starting"
+        self.realtime: _Realtime | None = None
         self._latest: list[transport.Latest] = []
         self._estop_callbacks: list[Callable[[str], None]] = []
         self._notifier = _Notifier()
@@ -179,7 +186,17 @@ class ServiceContext:
 
     # ------------------------------------------------------------------ lifecycle
     def ready(self) -> None:
-        """The service is up: READY=1 to systemd, state 'running' in the status."""
+        """The service is up: READY=1 to systemd, state 'running' in the status.
+
+        Called by the service's loop thread once everything is declared: the loop thread gets its
+        SCHED_FIFO priority here (``[services.realtime].fifo_priority``), so neither Zenoh's threads nor
+        the callback threads of the subscribers declared before inherit it.
+        """
+        if self.realtime is not None:
+            apply_realtime(self.name, self.robot, "loop", self.realtime)
+            self.counters.update(self.realtime.counters())
+            if self.realtime.notes:
+                self.log.info("real-time: %s", ", ".join(self.realtime.notes))
         self.state = "running"
         self._notifier.send("READY=1")
         self.publish_status()
@@ -216,6 +233,61 @@ class ServiceContext:
         self._estop_pub.close()
 
 
+class _Realtime:
+    """What :func:`apply_realtime` was granted; ``close()`` gives the CPU latency request up."""
+
+    def __init__(self):
+        self.request: CpuLatencyRequest | None = None
+        self.fifo_priority = 0
+        self.notes: list[str] = []
+
+    def counters(self) -> dict[str, int]:
+        out = {"rt_fifo_priority": self.fifo_priority}
+        if self.request is not None and self.request.granted:
+            out["rt_cpu_latency_us"] = self.request.us
+        return out
+
+    def close(self) -> None:
+        if self.request is not None:
+            self.request.close()
+
+
+def apply_realtime(name: str, robot, stage: str, got: _Realtime | None = None,
+                   device: str | None = None) -> _Realtime:
+    """Apply ``[services.realtime]`` for service ``name``; never raises for a refused privilege.
+
+    ``stage="process"`` (before the Zenoh session opens, so its threads inherit): timer slack and the
+    CPU latency request (:class:`stack.clock.CpuLatencyRequest`). ``stage="loop"`` (in the thread that
+    runs the service's loop, after the session is open): SCHED_FIFO at ``fifo_priority[name]``. A refusal
+    is logged as a warning and the service runs on unprivileged: it is a latency setting, not a safety
+    one. ``device`` replaces ``/dev/cpu_dma_latency`` (tests).
+    """
+    rt = (robot.config.get("services") or {}).get("realtime") or {}
+    got = got if got is not None else _Realtime()
+    if stage == "process":
+        slack = int(rt.get("timer_slack_ns", 1))
+        if set_timer_slack(slack):
+            got.notes.append(f"timer slack {slack} ns")
+        us = rt.get("cpu_dma_latency_us")
+        if us is not None:
+            got.request = CpuLatencyRequest(int(us), **({"path": device} if device else {}))
+            if got.request.granted:
+                got.notes.append(got.request.detail)
+            else:
+                log.warning("%s: no CPU latency request (%s): running with the idle states' wake-up cost",
+                            name, got.request.detail)
+    else:
+        prio = (rt.get("fifo_priority") or {}).get(name)
+        if prio:
+            granted = try_realtime(int(prio))
+            if "SCHED_FIFO" in granted:
+                got.fifo_priority = int(prio)
+                got.notes.append(f"SCHED_FIFO {prio} on the loop thread")
+            else:
+                log.warning("%s: SCHED_FIFO %d not permitted: the loop runs SCHED_OTHER", name, prio)
+    return got
+
+
 def base_parser(name: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"cdpr run {name}")
     p.add_argument("--config", required=True, help="robot description TOML (with its [services] section)")
@@ -246,6 +318,7 @@ def service_main(name: str, run: Callable[[ServiceContext], None], argv=None,
         print(f"cdpr run {name}: configuration error: {e}", file=sys.stderr)
         return 2
     stop = threading.Event()
+    rt = apply_realtime(name, robot, "process")
 
     def _on_signal(signum, frame):
         stop.set()
@@ -257,6 +330,8 @@ def service_main(name: str, run: Callable[[ServiceContext], None], argv=None,
             ctx.stop = stop
             token = session.liveliness().declare_token(messages.alive(robot.name, name))
             try:
+                ctx.realtime = rt
+                ctx.counters.update(rt.counters())
                 ctx.start_background()
                 # everything imported and built so far lives as long as the process: out of the collector's
                 # reach, it costs the loops no gc pauses and the exit no final collection (0.2-0.8 s each)
@@ -275,5 +350,6 @@ def service_main(name: str, run: Callable[[ServiceContext], None], argv=None,
                 token.undeclare()
                 log.debug("%s: context closed in %.2f s", name, time.monotonic() - t_close)
     finally:
+        rt.close()
         for s, h in old.items():
             signal.signal(s, h)

@@ -314,7 +314,7 @@ def run(ctx: ServiceContext) -> None:
     watched = set()                    # services seen alive once: losing one of them holds
     rate_hz = r.config["control"]["rate_hz"]
     period = 1.0 / rate_hz
-    rate = Rate(period)
+    rate = Rate(period, spin_s=float(svc.get("spin_us", 0.0)) * 1e-6)
     last_status = 0.0
     step_s = 0.0
     t_prev = time.monotonic()

@@ -13,7 +13,14 @@ import os
 import time
 from dataclasses import dataclass
 
-__all__ = ["now_ns", "Rate", "try_realtime"]
+__all__ = ["now_ns", "Rate", "try_realtime", "set_timer_slack", "CpuLatencyRequest"]
+
+PR_SET_TIMERSLACK = 29
+"""prctl(2) option: the calling thread's timer slack in ns (inherited by threads it creates)."""
+
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+"""The PM QoS device: while a process holds it open with a value written, no CPU enters an idle state
+whose exit latency exceeds that value (Documentation/power/pm_qos_interface.rst)."""
 
 
 def now_ns() -> int:
@@ -94,3 +101,83 @@ def try_realtime(priority: int = 50, cpus: set[int] | None = None) -> str:
     except (OSError, AttributeError, PermissionError):
         got.append("SCHED_OTHER")
     return ", ".join(got)
+
+
+def set_timer_slack(ns: int = 1) -> bool:
+    """Set the calling thread's timer slack (``prctl(PR_SET_TIMERSLACK, ns)``); never raises.
+
+    Linux lets a sleep of a SCHED_OTHER thread end up to the slack (50 us by default) after its
+    deadline so that wake-ups can be merged. A control loop wants its deadline: 1 ns. Unprivileged;
+    threads created afterwards inherit the value, so call it before opening the Zenoh session.
+    Returns whether it was applied.
+    """
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(PR_SET_TIMERSLACK, int(ns), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+class CpuLatencyRequest:
+    """Hold a PM QoS CPU latency request (``/dev/cpu_dma_latency``) for as long as this object is open.
+
+    Waking an idle CPU costs its idle state's exit latency, on a virtual machine a trip through the
+    hypervisor: each of the three to five thread wake-ups of a message between processes pays it. With
+    ``0`` written the CPUs poll instead of halting when idle (``cyclictest`` does the same). The
+    request is the minimum over every holder and ends when the file is closed (also when the process
+    dies). Needs write access to the device (root, or a udev rule for the service's group).
+
+    Parameters
+    ----------
+    us : int
+        Largest acceptable exit latency in microseconds (0: never halt).
+    path : str
+        The device (a test may point it at an ordinary file).
+
+    Attributes
+    ----------
+    granted : bool
+        Whether the request is held.
+    detail : str
+        What was held, or why not.
+    """
+
+    def __init__(self, us: int, path: str = CPU_DMA_LATENCY):
+        import struct
+
+        if type(us) is not int or us < 0:
+            raise ValueError(f"cpu latency request must be an int >= 0 us, got {us!r}")
+        self.us = us
+        self._fd: int | None = None
+        try:
+            fd = os.open(path, os.O_WRONLY)
+        except OSError as exc:
+            self.granted = False
+            self.detail = f"{path}: {exc.strerror or exc}"
+            return
+        try:
+            os.write(fd, struct.pack("i", us))
+        except OSError as exc:
+            os.close(fd)
+            self.granted = False
+            self.detail = f"{path}: {exc.strerror or exc}"
+            return
+        self._fd = fd
+        self.granted = True
+        self.detail = f"cpu_dma_latency {us} us"
+
+    def close(self) -> None:
+        """Give the request up (idempotent)."""
+        if self._fd is not None:
+            try:
+                os.close(self._fd)
+            finally:
+                self._fd = None
+
+    def __enter__(self) -> "CpuLatencyRequest":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -33,7 +33,7 @@ class Field:
 
     kind: ``"float"``, ``"int"``, ``"str"``, ``"bool"``, ``"array"`` (numbers, any nesting, with ``shape``),
     ``"list[str]"``, ``"list[int]"``, ``"float|array"`` (a scalar or an array of ``shape``), ``"map[str]"``
-    (a table of strings).
+    (a table of strings), ``"map[int]"`` (a table of integers, each within ``min``/``max``).
     """
 
     kind: str
@@ -131,6 +131,13 @@ def _check_field(file, key, f: Field, v, dims):
         if not isinstance(v, Mapping) or not all(isinstance(a, str) and isinstance(b, str) for a, b in v.items()):
             raise _expect(file, key, "a table of strings", v)
         out = dict(v)
+    elif k == "map[int]":
+        if not isinstance(v, Mapping) or not all(isinstance(a, str) for a in v):
+            raise _expect(file, key, "a table of integers", v)
+        for a in v:
+            if f.choices is not None and a not in f.choices:
+                raise _expect(file, f"{key}.{a}", "a key among " + ", ".join(f.choices), a)
+        out = {a: _check_number(file, f"{key}.{a}", f, b, integer=True) for a, b in v.items()}
     elif k in ("list[str]", "list[int]"):
         t = str if k == "list[str]" else int
         if not isinstance(v, list) or not all(isinstance(x, t) and not isinstance(x, bool) for x in v):
@@ -138,7 +145,7 @@ def _check_field(file, key, f: Field, v, dims):
         out = list(v)
     else:  # pragma: no cover - schema bug
         raise ValueError(f"unknown field kind {k!r}")
-    if f.choices is not None and out not in f.choices:
+    if f.choices is not None and k != "map[int]" and out not in f.choices:
         raise _expect(file, key, "one of " + ", ".join(map(repr, f.choices)), v)
     if f.check is not None:
         msg = f.check(out)
@@ -370,6 +377,18 @@ ROBOT_SCHEMA: dict = {
                            required=False, default={}),
         "run_dir": Field("str", "where the sim links its devices and services keep runtime files",
                          required=False, default="/tmp/cdpr"),
+        "realtime": {
+            "__optional__": True,
+            "cpu_dma_latency_us": Field("int", "hold a PM QoS request (/dev/cpu_dma_latency) of this many us in "
+                                        "every service: 0 keeps idle CPUs polling instead of halting; needs "
+                                        "write access to the device", required=False, min=0, max=1_000_000),
+            "fifo_priority": Field("map[int]", "service -> SCHED_FIFO priority of its loop thread, where "
+                                   "permitted", required=False, default={}, min=1, max=98,
+                                   choices=("sim", "camera", "imu", "control", "winch", "teleop", "router")),
+            "timer_slack_ns": Field("int", "timer slack of every service's threads (prctl PR_SET_TIMERSLACK; "
+                                    "Linux's default is 50 000)", required=False, default=1, min=1,
+                                    max=50_000_000),
+        },
         "tls": {
             "__optional__": True,
             "certs_dir": Field("str", "ca.pem and <service>.pem/.key (python -m services.certs DIR), relative "
@@ -413,6 +432,9 @@ ROBOT_SCHEMA: dict = {
                                      required=False, default="imu", choices=("imu", "observer")),
             "winch_lag_s": Field("float", "DVS set-point lead (0: the paper's law)", required=False,
                                  default=0.0, min=0.0),
+            "spin_us": Field("float", "busy-wait the last spin_us before each tick's deadline (costs "
+                             "rate_hz * spin_us of CPU, takes the wake-up's tail out of the lateness)",
+                             required=False, default=0.0, min=0.0, max=5000.0),
         },
         "teleop": {
             "__optional__": True,

@@ -19,6 +19,9 @@ extras=all
 install -m 0644 "$config" /etc/cdpr/robot.toml
 cp -r "$(dirname "$config")/zenoh" /etc/cdpr/
 /opt/cdpr/venv/bin/cdpr workspace --config /etc/cdpr/robot.toml --grid 3 --json /dev/null >/dev/null  # validates
+# [services.realtime].cpu_dma_latency_us needs write access to the PM QoS device: give it to the cdpr group
+echo 'KERNEL=="cpu_dma_latency", GROUP="cdpr", MODE="0660"' > /etc/udev/rules.d/90-cdpr-cpu-latency.rules
+udevadm control --reload-rules 2>/dev/null && udevadm trigger --name-match=cpu_dma_latency 2>/dev/null || true
 install -m 0644 "$here"/systemd/cdpr-*.service "$here"/systemd/cdpr-*.target /etc/systemd/system/
 systemctl daemon-reload
 systemctl enable --now "cdpr-$host.target"

@@ -18,7 +18,20 @@ import numpy as np
 
 from .figures import figure, median, p99, stats_us
 
-__all__ = ["frames", "messages", "winch"]
+__all__ = ["frames", "messages", "winch", "latency_request"]
+
+RT_NOTE = ("with a PM QoS CPU latency request of 0 us held (/dev/cpu_dma_latency, as "
+           "[services.realtime].cpu_dma_latency_us = 0 does in each service): idle CPUs poll instead of halting")
+
+
+def latency_request():
+    """A held :class:`stack.clock.CpuLatencyRequest` of 0 us, or None where it is not permitted."""
+    from stack.clock import CpuLatencyRequest
+
+    req = CpuLatencyRequest(0)
+    if not req.granted:
+        return None
+    return req
 
 IDS = (1, 2, 3)
 BAUD = 1_000_000
@@ -38,7 +51,7 @@ def frames(n: int, rate_hz: float = 500.0) -> list[dict]:
             f"alone (no frame): median {notify['p50_s'] * 1e6:.0f} us, p99 {notify['p99_s'] * 1e6:.0f} us "
             f"(frames.notify_median): the ring's own share is the difference")
     base = "plain Zenoh put of the frame over TCP (shared memory off)"
-    return [
+    figs = [
         figure("frames.ring_median", "frame sim -> camera (300 KB), ring + notification, median",
                ring["p50_s"] * 1e6, "us", base, tcp["p50_s"] * 1e6, "<= 200", note),
         figure("frames.ring_p99", "frame sim -> camera (300 KB), ring + notification, p99",
@@ -50,6 +63,16 @@ def frames(n: int, rate_hz: float = 500.0) -> list[dict]:
         figure("frames.copies", "user-space copies of the whole frame per frame, ring path", 1, "copies",
                base, 4, None, f"ring: {bf.COPIES['ring']}; tcp: {bf.COPIES['tcp']}"),
     ]
+    req = latency_request()
+    if req is not None:
+        with req:
+            rt = bf.run_mode("ring", n, rate_hz)
+        figs.append(figure("frames.ring_median_rt", "frame sim -> camera (300 KB), ring + notification, CPU "
+                           "latency request 0 us, median", rt["p50_s"] * 1e6, "us",
+                           "the same path without the request (frames.ring_median)", ring["p50_s"] * 1e6,
+                           "<= 200", f"{RT_NOTE}; received {rt['received']}/{rt['sent']}, p99 "
+                           f"{rt['p99_s'] * 1e6:.0f} us"))
+    return figs
 
 
 def messages(n: int) -> list[dict]:
@@ -67,12 +90,25 @@ def messages(n: int) -> list[dict]:
     note = (f"WinchGoal (3 cables) at 1 kHz, {len(stack_path)} and {len(express)} of {n} kept (first 10 "
             "dropped as warm-up); stamp_ns before encode -> "
             "subscriber callback after decode, same host clock")
-    return [
+    figs = [
         figure("messages.control_median", "control message one-way between processes, median", m, "us",
                base, bm_, "<= 100", note),
         figure("messages.control_p99", "control message one-way between processes, p99", p, "us",
                base, bp, "<= 250", note),
     ]
+    req = latency_request()
+    if req is not None:
+        with req:
+            rt = trimmed(bm._run("small", n, 1e-3, False, True, False))
+        rm, rp = stats_us(rt)
+        rbase = "the same path without the request (messages.control_median / _p99)"
+        figs += [
+            figure("messages.control_median_rt", "control message one-way between processes, CPU latency "
+                   "request 0 us, median", rm, "us", rbase, m, "<= 100", f"{RT_NOTE}; {len(rt)} kept"),
+            figure("messages.control_p99_rt", "control message one-way between processes, CPU latency "
+                   "request 0 us, p99", rp, "us", rbase, p, "<= 250", f"{RT_NOTE}; {len(rt)} kept"),
+        ]
+    return figs
 
 
 def _winchbus_cycles(path: str, cycles: int) -> list[float]:
@@ -106,6 +142,15 @@ def winch(cycles: int) -> list[dict]:
         with BusServerProcess(list(IDS), BAUD, return_delay_time=0, wire_time=wire) as srv:
             ours = _winchbus_cycles(srv.path, cycles)
             raw = dxl_bench._cycle_times(srv.path, BAUD, cycles, False)
+            req = latency_request() if not wire else None
+            if req is not None:
+                with req:
+                    rt = _winchbus_cycles(srv.path, cycles)
+                figs.append(figure(
+                    "winch.cycle_median_wire_off_rt", "winch cycle, 3 motors, wire time off, CPU latency request "
+                    "0 us, median", median(rt) * 1e6, "us", "the same cycle without the request "
+                    "(winch.cycle_median_wire_off)", median(ours) * 1e6, "<= 200",
+                    f"{RT_NOTE}; {cycles} cycles, p99 {p99(rt) * 1e6:.0f} us"))
         tag = "on" if wire else "off"
         figs.append(figure(
             f"winch.cycle_median_wire_{tag}",

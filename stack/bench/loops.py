@@ -4,8 +4,11 @@ Measured in a spawned child process (so a real-time policy never leaks into the 
 
 1. baseline: ``time.sleep(period)`` after each tick, no absolute deadlines; the lateness of tick k is
    measured against the ideal schedule ``t0 + k * period`` (so it includes the accumulated drift);
-2. ``Rate(period)`` unprivileged (SCHED_OTHER, no spin);
-3. if :func:`stack.clock.try_realtime` grants SCHED_FIFO: ``Rate(period, spin_s=SPIN_S)``.
+2. ``Rate(period)`` unprivileged (SCHED_OTHER, no spin, Linux's default 50 us timer slack);
+3. ``Rate`` as the control service runs it unprivileged: timer slack 1 ns
+   (:func:`stack.clock.set_timer_slack`, ``[services.realtime].timer_slack_ns``) and the busy-wait of
+   ``[services.control].spin_us`` in configs/pisaro2.toml (the headline unprivileged figure);
+4. if :func:`stack.clock.try_realtime` grants SCHED_FIFO: ``Rate(period, spin_s=SPIN_S)``.
 
 Each tick does a token amount of work (``WORK_S`` of busy time) as a control step would.
 """
@@ -57,13 +60,26 @@ def _rate_loop(period: float, n: int, spin: float) -> tuple[list[float], float]:
     return late, drift
 
 
-def _child(cases, out) -> None:
-    from stack.clock import try_realtime
+def control_spin_s() -> float:
+    """``[services.control].spin_us`` of configs/pisaro2.toml, in s."""
+    from pathlib import Path
+
+    from stack.config import load_toml
+
+    cfg = load_toml(Path(__file__).resolve().parents[2] / "configs" / "pisaro2.toml")
+    return float(((cfg.get("services") or {}).get("control") or {}).get("spin_us", 0.0)) * 1e-6
+
+
+def _child(cases, spin, out) -> None:
+    from stack.clock import set_timer_slack, try_realtime
 
     res = {}
     for period, n in cases:
         res[("sleep", period)] = _sleep_loop(period, n)
         res[("rate", period)] = _rate_loop(period, n, 0.0)
+    set_timer_slack(1)
+    for period, n in cases:
+        res[("service", period)] = _rate_loop(period, n, spin)
     granted = try_realtime(50)
     if "SCHED_FIFO" in granted:
         for period, n in cases:
@@ -76,10 +92,11 @@ def lateness(seconds_per_case: float) -> list[dict]:
     cases = [(1 / 100.0, max(50, int(100 * seconds_per_case))), (1 / 500.0, max(100, int(500 * seconds_per_case)))]
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    proc = ctx.Process(target=_child, args=(cases, q))
+    spin = control_spin_s()
+    proc = ctx.Process(target=_child, args=(cases, spin, q))
     proc.start()
     try:
-        granted, res = q.get(timeout=3 * len(cases) * seconds_per_case * 3 + 120)
+        granted, res = q.get(timeout=4 * len(cases) * seconds_per_case * 3 + 120)
     finally:
         proc.join(10)
         if proc.is_alive():
@@ -93,9 +110,16 @@ def lateness(seconds_per_case: float) -> list[dict]:
         base = (f"time.sleep(period) loop, no absolute deadlines (lateness vs ideal schedule, drift "
                 f"{sdrift * 1e3:.1f} ms after {n} ticks)")
         rl, rdrift = res[("rate", period)]
-        figs.append(figure(f"loop.lateness_p99_{hz}hz", f"loop lateness at {hz} Hz, Rate unprivileged, p99",
-                           p99(rl) * 1e6, "us", base, p99(sl) * 1e6, "<= 400",
-                           f"SCHED_OTHER, no spin, {n} ticks; end offset {rdrift * 1e6:.0f} us"))
+        cl, cdrift = res[("service", period)]
+        figs.append(figure(f"loop.lateness_p99_{hz}hz", f"loop lateness at {hz} Hz, Rate unprivileged as the "
+                           f"control service runs it (timer slack 1 ns, spin {spin * 1e6:.0f} us), p99",
+                           p99(cl) * 1e6, "us", base, p99(sl) * 1e6, "<= 400",
+                           f"SCHED_OTHER, {n} ticks, spin costs {spin * hz * 100:.0f} % of a core; end offset "
+                           f"{cdrift * 1e6:.0f} us; without spin and slack: p99 {p99(rl) * 1e6:.0f} us "
+                           f"(loop.lateness_p99_{hz}hz_plain)"))
+        figs.append(figure(f"loop.lateness_p99_{hz}hz_plain", f"loop lateness at {hz} Hz, Rate unprivileged, no "
+                           "spin, default timer slack, p99", p99(rl) * 1e6, "us", base, p99(sl) * 1e6, None,
+                           f"SCHED_OTHER, {n} ticks; end offset {rdrift * 1e6:.0f} us"))
         if rt:
             tl, tdrift = res[("rt", period)]
             figs.append(figure(f"loop.lateness_p99_{hz}hz_rt", f"loop lateness at {hz} Hz, Rate SCHED_FIFO + "

@@ -35,10 +35,12 @@ QUICK_KEYS = (
     "control.dvs_median", "control.vs25d_median", "physics.pisaro2_rtf", "physics.acrobot_rtf",
     "frames.ring_median", "frames.ring_p99", "frames.notify_median", "frames.copies", "messages.control_median",
     "messages.control_p99", "winch.cycle_median_wire_off", "winch.cycle_median_wire_on",
-    "loop.lateness_p99_100hz", "loop.lateness_p99_500hz", "loop.drift_100hz", "loop.drift_500hz",
+    "loop.lateness_p99_100hz", "loop.lateness_p99_500hz", "loop.lateness_p99_100hz_plain",
+    "loop.lateness_p99_500hz_plain", "loop.drift_100hz", "loop.drift_500hz",
 )
 """Figure keys every run produces (the real-time loop figures ``loop.lateness_p99_*_rt`` only where
-SCHED_FIFO is granted; the full run adds ``e2e.*`` and ``stack.*``)."""
+SCHED_FIFO is granted, the ``*_rt`` figures of frames, messages and the winch cycle only where the CPU
+latency request is; the full run adds ``e2e.*`` and ``stack.*``)."""
 
 
 def _counts(quick: bool, samples: int | None) -> dict:

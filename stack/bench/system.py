@@ -50,8 +50,14 @@ def _free_ports(n: int) -> list[int]:
     return ports
 
 
-def private_config(directory: Path, event_mode: bool, base: str = "pisaro2") -> Path:
-    """Copy of configs/<base>.toml with free ports, its own run dir and the given control event mode."""
+REALTIME = {"cpu_dma_latency_us": 0, "fifo_priority": {"camera": 50, "imu": 50, "control": 60, "winch": 55}}
+"""The ``[services.realtime]`` of the deployment (the commented table in configs/pisaro2.toml) for the
+stacks run with real-time settings."""
+
+
+def private_config(directory: Path, event_mode: bool, base: str = "pisaro2", realtime: dict | None = None) -> Path:
+    """Copy of configs/<base>.toml with free ports, its own run dir, the given control event mode and,
+    if given, a ``[services.realtime]`` table."""
     text = (CONFIGS / f"{base}.toml").read_text()
     names = re.findall(r'^(\w+) = "tcp/127\.0\.0\.1:\d+"', text, flags=re.M)
     ports = _free_ports(len(names) + 1)
@@ -68,7 +74,15 @@ def private_config(directory: Path, event_mode: bool, base: str = "pisaro2") -> 
                       f"{'true' if event_mode else 'false'}", text, count=1, flags=re.M)
     if n != 1:
         raise RuntimeError("configs/pisaro2.toml: no [services.winch] goal_timeout_ms line to add event_driven to")
-    path = directory / f"{base}-{'event' if event_mode else 'polled'}.toml"
+    if realtime:
+        prio = ", ".join(f"{k} = {v}" for k, v in realtime.get("fifo_priority", {}).items())
+        rows = [f"{k} = {v}" for k, v in realtime.items() if k != "fifo_priority"]
+        rows += [f"fifo_priority = {{{prio}}}"] if prio else []
+        text, n = re.subn(r"^\[services\.endpoints\]$", "[services.realtime]\n" + "\n".join(rows)
+                          + "\n\n[services.endpoints]", text, count=1, flags=re.M)
+        if n != 1:
+            raise RuntimeError(f"configs/{base}.toml: no [services.endpoints] table to put [services.realtime] before")
+    path = directory / f"{base}-{'event' if event_mode else 'polled'}{'-rt' if realtime else ''}.toml"
     path.write_text(text)
     return path
 
@@ -247,11 +261,17 @@ def _one_stack(cfg: Path, cpu_window_s: float, e2e_window_s: float, log) -> dict
 
 
 def run_stacks(cpu_window_s: float = 10.0, e2e_window_s: float = 5.0, log=print) -> list[dict]:
-    """End-to-end latency (event mode vs polled control) and CPU/RSS of the stack (see module doc)."""
+    """End-to-end latency (event mode vs polled control) and CPU/RSS of the stack (see module doc);
+    where the CPU latency request is permitted, both stacks again with the deployment's real-time
+    settings (:data:`REALTIME`)."""
+    rt_ok = os.access("/dev/cpu_dma_latency", os.W_OK)
     with tempfile.TemporaryDirectory(prefix="cdpr-bench-") as tmp:
         tmp = Path(tmp)
         ev = _one_stack(private_config(tmp, True), cpu_window_s, e2e_window_s, log)
         po = _one_stack(private_config(tmp, False), cpu_window_s, e2e_window_s, log)
+        if rt_ok:
+            ev_rt = _one_stack(private_config(tmp, True, realtime=REALTIME), cpu_window_s, e2e_window_s, log)
+            po_rt = _one_stack(private_config(tmp, False, realtime=REALTIME), cpu_window_s, e2e_window_s, log)
     figs = []
     L, B = ev["lat"] * 1e6, po["lat"] * 1e6
     def state(d):
@@ -294,4 +314,25 @@ def run_stacks(cpu_window_s: float = 10.0, e2e_window_s: float = 5.0, log=print)
                            "event-mode stack", ev_u.get(name, (None, None))[0], None))
         figs.append(figure(f"stack.rss_{name}", f"RSS of service {name} (with its child processes)",
                            po_u[name][1], "MiB", "event-mode stack", ev_u.get(name, (None, None))[1], None))
+    if rt_ok:
+        rtext = ("[services.realtime] " + ", ".join(f"{k} = {v}" for k, v in REALTIME.items())
+                 + f"; event mode: {len(ev_rt['bus'])} goals written, {state(ev_rt)}")
+        rbase = "the same event-mode stack without the real-time settings (e2e.exposure_to_bus_*)"
+        figs.append(figure("e2e.exposure_to_bus_median_rt", "exposure -> winch goal written on the bus, event "
+                           "mode, real-time settings, median", median(ev_rt["bus"] * 1e6), "us", rbase,
+                           median(ev["bus"] * 1e6), "<= 1000", rtext))
+        figs.append(figure("e2e.exposure_to_bus_p99_rt", "exposure -> winch goal written on the bus, event "
+                           "mode, real-time settings, p99", p99(ev_rt["bus"] * 1e6), "us", rbase,
+                           p99(ev["bus"] * 1e6), "<= 2000", rtext))
+        R = ev_rt["lat"] * 1e6
+        for key, name, i in (("e2e.exposure_to_pose_median_rt", "exposure -> pose published", 0),
+                             ("e2e.pose_to_tick_median_rt", "pose published -> control tick start", 1),
+                             ("e2e.tick_to_goal_median_rt", "control tick start -> goal received by a subscriber", 3)):
+            figs.append(figure(key, f"{name}, real-time settings, median", median(col(R, i)), "us",
+                               "without the real-time settings", median(col(L, i)), None, rtext))
+        rt_u = po_rt["usage"]
+        figs.append(figure("stack.cpu_total_rt", "CPU of the whole sim stack, holding, real-time settings",
+                           sum(c for c, _ in rt_u.values()), "cores", "the same stack without them (stack.cpu_total)",
+                           total, "<= 1.2", "per service: " + ", ".join(f"{k} {c:.2f}" for k, (c, _) in rt_u.items())
+                           + f"; {rtext.split(';')[0]}"))
     return figs
