@@ -9,8 +9,13 @@ Frame sources (``[services.camera].source``, or ``sim`` whenever ``--sim`` is gi
 - ``v4l2:/dev/videoN`` or ``opencv:N``: ``cv2.VideoCapture`` in a grab thread, stamped at grab time.
 - ``plugin:<module>:<factory>``: a vendor SDK source, ``factory(ctx, post) -> FrameSource``.
 
-All sources post into a :class:`Mailbox` of depth 1, so the processing loop always takes the
-newest frame; replaced frames are counted as ``frames_dropped``. A ring frame is processed in place
+By default (``[services.camera].inline = true``) each frame is processed on the thread that delivers
+it (Zenoh's receive thread for ``sim``, the grab thread for a camera): no hand-over, one thread wake-up
+less per frame. A frame that arrives while the previous one is still being processed waits for it
+(the source's own buffering bounds the backlog: Zenoh's queue, the driver's buffers). An exception
+in the processing is re-raised by the service loop, which then fails as it would without inline.
+With ``inline = false`` sources post into a :class:`Mailbox` of depth 1, so the processing loop always
+takes the newest frame; replaced frames are counted as ``frames_dropped``. A ring frame is processed in place
 and its slot is checked again afterwards (seqlock, :meth:`FrameRing.valid`): a frame overwritten
 during processing is dropped (``frames_torn``), one already gone when fetched is counted as
 ``frames_overwritten``.
@@ -405,31 +410,56 @@ def run(ctx) -> None:
         raise ConfigError(ctx.robot.source, "camera.mode", f"one of {sorted(PIPELINES)}")
     pipeline = PIPELINES[mode](ctx)
     responder = transport.serve_latest(ctx.session, pipeline.key, pipeline.pub)
+    inline = bool((ctx.svc_cfg.get("camera") or {}).get("inline", True))
     box = Mailbox()
-    source = make_source(ctx, box.post)
+    busy = threading.Lock()
+    failure: list[BaseException] = []
+    closing = [False]
+
+    def handle(item) -> None:
+        frame = source.fetch(item)
+        if frame is None:
+            return
+        t0 = time.perf_counter()
+        result = pipeline.process(frame.image)
+        detect_s = time.perf_counter() - t0
+        if not frame.valid():
+            ctx.count("frames_torn")
+            return
+        ctx.count("frames")
+        ctx.count("poses_valid" if result["valid"] else "poses_invalid")
+        pipeline.publish(frame, result, detect_s)
+
+    def on_item(item) -> None:
+        """Inline: the frame is processed on the thread that delivered it (no hand-over to the loop)."""
+        with busy:
+            if closing[0] or failure:
+                return
+            try:
+                handle(item)
+            except Exception as exc:      # the loop re-raises it: the service fails as without inline
+                failure.append(exc)
+
+    source = make_source(ctx, on_item if inline else box.post)
     try:
         source.start()
         ctx.ready()
-        log.info("camera: %s, source %s", mode, type(source).__name__)
+        log.info("camera: %s, source %s%s", mode, type(source).__name__,
+                 ", frames processed as they arrive" if inline else "")
         while not ctx.stop.is_set():
             ctx.watchdog()
+            if inline:
+                if failure:
+                    raise failure[0]
+                ctx.stop.wait(WAIT_S)
+                continue
             item = box.take(WAIT_S)
             ctx.counters["frames_dropped"] = box.dropped
-            if item is None:
-                continue
-            frame = source.fetch(item)
-            if frame is None:
-                continue
-            t0 = time.perf_counter()
-            result = pipeline.process(frame.image)
-            detect_s = time.perf_counter() - t0
-            if not frame.valid():
-                ctx.count("frames_torn")
-                continue
-            ctx.count("frames")
-            ctx.count("poses_valid" if result["valid"] else "poses_invalid")
-            pipeline.publish(frame, result, detect_s)
+            if item is not None:
+                handle(item)
     finally:
+        with busy:                         # a frame being processed finishes; none starts after this
+            closing[0] = True
         source.close()
         responder.close()
         pipeline.pub.close()

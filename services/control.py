@@ -291,8 +291,10 @@ def run(ctx: ServiceContext) -> None:
     ctl = Controller(r, svc, period_s=(1.0 / cam_rate) if event_mode else 1.0 / r.config["control"]["rate_hz"])
     # inputs are read once per tick: polled subscribers cost nothing per message; the pose is a
     # callback subscriber only in event mode, where its arrival starts the tick
-    pose = ctx.latest(messages.pose(name), messages.POSE, polled=not (event_mode and r.planar))
-    tag = (ctx.latest(messages.pose_tag(name), messages.POSE_TAG, polled=not event_mode)
+    # (decoded on zenoh's receiving thread, which then wakes this loop: one thread hand-over per pose)
+    pose = ctx.latest(messages.pose(name), messages.POSE, polled=not (event_mode and r.planar),
+                      direct=event_mode and r.planar)
+    tag = (ctx.latest(messages.pose_tag(name), messages.POSE_TAG, polled=not event_mode, direct=event_mode)
            if not r.planar else None)
     vel = ctx.latest(messages.imu_velocity(name), messages.VELOCITY, polled=True)
     wst = ctx.latest(messages.winch_state(name), messages.WINCH_STATE, polled=True)

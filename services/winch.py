@@ -8,14 +8,16 @@ Each cycle, on absolute deadlines at ``[services.winch].rate_hz`` (`stack.clock.
    mode, refused jumps are counted). While the e-stop is engaged, or a motor reports a hardware
    error, the last applied goals are held and goals are refused; an e-stop release (ESTOP with
    ``engaged=False``) lets goals in again, still under the step limit from the held position;
-2. one bus cycle (`stack.devices.dynamixel.WinchBus`): GroupSyncWrite of the goal, GroupSyncRead of
-   current, velocity and position;
+2. one bus cycle (`stack.devices.dynamixel.WinchBus.cycle_ticks`): GroupSyncWrite of the goal and
+   GroupSyncRead of current, velocity and position, both instruction packets in one write to the port;
 3. publish `messages.WINCH_STATE` with ``stamp_ns`` = time of the read, ``goal_stamp_ns`` = the stamp of
-   the goal written (absent while holding) and ``written_ns`` = when the write completed.
+   the goal written (absent while holding) and ``written_ns`` = when that goal's first write completed.
 
-With ``[services.winch].event_driven`` (for the control's event mode) a cycle also starts as soon as a
-new goal arrives, so a goal reaches the bus without waiting for the next deadline; the step limit is
-then a goal period's worth (the camera frame period) instead of a bus cycle's.
+With ``[services.winch].event_driven`` (for the control's event mode) a goal is written as soon as it
+arrives (its subscriber decodes on Zenoh's receiving thread, which wakes the loop), without waiting for
+the next deadline; the GroupSyncRead and the WINCH_STATE stay at ``rate_hz`` (a goal between two reads
+is only written, counted as ``goal_writes_between_reads``). The step limit is then a goal period's
+worth (the camera frame period) instead of a bus cycle's.
 
 A failed bus cycle is retried on the next one; after `MAX_BUS_FAILURES` consecutive failures the
 service raises the e-stop.
@@ -45,6 +47,7 @@ On exit the motors hold (torque on) or turn torque off, as ``[services.winch].on
 from __future__ import annotations
 
 import collections
+import math
 import sys
 import threading
 import time
@@ -179,7 +182,8 @@ def run(ctx) -> None:
     if event_driven:
         cam = ctx.cfg.get("camera") or {}
         goal_period = min(period, 1.0 / float(cam.get("rate_hz", 1.0 / period)))
-    goals = ctx.latest(messages.winch_goal(ctx.robot_name), messages.WINCH_GOAL, polled=not event_driven)
+    goals = ctx.latest(messages.winch_goal(ctx.robot_name), messages.WINCH_GOAL, polled=not event_driven,
+                       direct=event_driven)
     state_pub = ctx.publisher(messages.winch_state(ctx.robot_name), messages.WINCH_STATE, express=True)
     estop_seen = threading.Event()
     ctx.on_estop(lambda reason: estop_seen.set())
@@ -209,6 +213,9 @@ def run(ctx) -> None:
         rate = Rate(period)
         n_goals = 0
         written_ns = None
+        written_stamp = -1                  # the goal stamp behind written_ns
+        last_written: list | None = None    # Goal Position ticks last written
+        last_read = -math.inf               # event-driven: the bus is read every period, goals written at once
         log.info("winch bus up on %s: ids %s, %.0f Hz%s, max goal step %.2f mm per goal period", port, w.ids,
                  cfg["rate_hz"], " and at each new goal" if event_driven else "",
                  1e3 * max_goal_step_m(v_max, goal_period))
@@ -274,9 +281,27 @@ def run(ctx) -> None:
                     torque = want_torque
                     ctx.count("torque_on" if torque else "torque_off")
                     log.warning("torque %s on request", "on" if torque else "off")
-                bus.write_ticks(held)
-                written_ns = now_ns()
-                reading = bus.read()
+                read_due = not event_driven or t_cycle - last_read >= 0.95 * period
+                if read_due:
+                    # the goal and the read leave in one write (WinchBus.cycle_ticks): one USB transfer
+                    last_read = t_cycle
+                    new_goal = held_stamp != written_stamp
+                    try:
+                        reading = bus.cycle_ticks(held)
+                    except MotorFault as exc:
+                        reading = exc.reading
+                        raise
+                    finally:
+                        if reading is not None:     # the write went out with the read
+                            last_written = list(held)
+                            if new_goal:
+                                written_stamp, written_ns = held_stamp, reading.stamp_ns
+                elif held != last_written:          # event-driven: a new goal between two reads
+                    bus.write_ticks(held)
+                    last_written = list(held)
+                    if held_stamp != written_stamp:
+                        written_stamp, written_ns = held_stamp, now_ns()
+                    ctx.count("goal_writes_between_reads")
             except MotorFault as exc:
                 reading, fault = exc.reading, exc
             except BusError as exc:
@@ -320,8 +345,9 @@ def run(ctx) -> None:
                 if ctx.counters["cycles"] % STATS_EVERY == 0:
                     _update_counters(ctx, bus, stats, rate)
             if event_driven:
-                # the next cycle at the next goal, or one period after this cycle's start at the latest
-                n_goals = goals.wait_received(n_goals, t_cycle + period - time.monotonic())
+                # the next write at the next goal, or at the next read (one period after the last) at the
+                # latest: a goal is written as soon as it arrives, the reading (and the state) stays at rate_hz
+                n_goals = goals.wait_received(n_goals, last_read + period - time.monotonic())
             else:
                 rate.sleep(ctx.stop)
     finally:

@@ -72,10 +72,11 @@ class Sensing:
 IDEAL_SENSING = Sensing()
 # the stack's own timing: the winch service applies the freshest goal every 5 ms, about 1.5 ms later
 # begey2019's setup: 500 fps camera with 0.1 mm / 0.5 mrad pose noise, MPU-9150 noise densities and a
-# residual accelerometer bias of a few mg, the paper's integrated + high-pass velocity
-REALISTIC_SENSING = Sensing(pose_noise_m=1e-4, angle_noise_rad=5e-4, accel_noise=0.0039, gyro_noise=8.7e-5,
-                            accel_bias=(0.02, -0.03), gyro_bias=2e-4, velocity="imu", winch_rate_hz=200.0,
-                            winch_delay_s=0.0015)
+# residual accelerometer bias of a few mg, the paper's integrated + high-pass velocity; the IMU sampled at
+# 500 Hz as configs/pisaro2.toml [imu] rate_hz
+REALISTIC_SENSING = Sensing(pose_noise_m=1e-4, angle_noise_rad=5e-4, imu_rate_hz=500.0, accel_noise=0.0039,
+                            gyro_noise=8.7e-5, accel_bias=(0.02, -0.03), gyro_bias=2e-4, velocity="imu",
+                            winch_rate_hz=200.0, winch_delay_s=0.0015)
 REALISTIC_ERRORS = ModelErrors(stiffness_scale=0.9, points_std_m=0.003, seed=1)
 
 

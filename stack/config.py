@@ -421,6 +421,9 @@ ROBOT_SCHEMA: dict = {
         "camera": {
             "__optional__": True,
             "source": Field("str", "frame source: 'sim', 'v4l2:/dev/videoN' or 'opencv:N'"),
+            "inline": Field("bool", "process each frame on the thread that delivers it (false: hand it to the "
+                            "service loop through a depth-1 mailbox, the newest frame wins)", required=False,
+                            default=True),
         },
         "control": {
             "__optional__": True,

@@ -220,7 +220,7 @@ WINCH_STATE = Schema("WinchState", 1, (
     F("torque", "bool", doc="torque enabled on all motors"),
     F("goal_stamp_ns", "int", required=False, **_STAMP,
       doc="stamp_ns of the WinchGoal written on the bus in this cycle (absent while holding)"),
-    F("written_ns", "int", required=False, **_STAMP, doc="wall time the cycle's Goal Position write completed"),
+    F("written_ns", "int", required=False, **_STAMP, doc="wall time the first write of goal_stamp_ns's goal completed"),
 ), doc="Present state of the winches read from the Dynamixel bus.")
 
 CONTROL_STATUS = Schema("ControlStatus", 1, (

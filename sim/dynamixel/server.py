@@ -399,6 +399,10 @@ class PtyBusServer:
         cursor = start + (pkt.wire_length * self._byte_s if self.wire_time else 0.0)
         with self.lock:
             replies = self.bus.process(pkt, self.clock() + (cursor - seen))
+        if len(replies) > 1 and not self.wire_time and not any(delay for delay, _ in replies):
+            # back-to-back status packets with no wire time: one write, as a USB-RS485 adapter hands them
+            # over in one transfer (the reader wakes once, not once per motor)
+            replies = [(0.0, b"".join(data for _, data in replies))]
         for delay, data in replies:
             cursor += delay + (len(data) * self._byte_s if self.wire_time else 0.0)
             _sleep_until(cursor)

@@ -4,8 +4,9 @@
   against the same frame in a plain Zenoh put over TCP (shared memory off), with the user-space copies
   per frame (:func:`stack.bench_frames.run_mode`).
 - Control messages (WinchGoal, 3 cables) one-way between processes at 1 kHz
-  (:func:`stack.bench_messages._run`): the stack's path (batched publisher, callback on a Python thread
-  as ``transport.Latest``) against the same with ``express`` (no batching).
+  (:func:`stack.bench_messages._run`): the stack's path for goals (express publisher, decoded on zenoh's
+  receiving thread as ``transport.Latest(direct=True)`` in the event-driven winch) against the same
+  message to zenoh-python's default callback thread; again with the CPU latency request where permitted.
 - Winch cycle: :class:`stack.devices.dynamixel.WinchBus` ``cycle()`` (GroupSyncWrite of 3 goals +
   GroupSyncRead of current, velocity and position) against :class:`sim.dynamixel.server.BusServerProcess`
   in its own process, with and without modelled wire time; baseline: the bare dynamixel_sdk cycle of
@@ -82,14 +83,16 @@ def messages(n: int) -> list[dict]:
     def trimmed(lat):
         return lat[min(10, len(lat) // 10):]          # connection warm-up, as bench_messages._report
 
-    stack_path = trimmed(bm._run("small", n, 1e-3, False, True, False))
-    express = trimmed(bm._run("small", n, 1e-3, True, True, False))
+    # the stack's path for a goal: express publisher (control), decoded on zenoh's receiving thread
+    # (the event-driven winch's Latest(direct=True)); baseline: zenoh-python's default callback thread
+    stack_path = trimmed(bm._run("small", n, 1e-3, True, True, True))
+    indirect = trimmed(bm._run("small", n, 1e-3, True, True, False))
     m, p = stats_us(stack_path)
-    bm_, bp = stats_us(express)
-    base = "same message with express=True (no batching)"
-    note = (f"WinchGoal (3 cables) at 1 kHz, {len(stack_path)} and {len(express)} of {n} kept (first 10 "
-            "dropped as warm-up); stamp_ns before encode -> "
-            "subscriber callback after decode, same host clock")
+    bm_, bp = stats_us(indirect)
+    base = "same message to a callback on zenoh-python's own callback thread (Latest default)"
+    note = (f"WinchGoal (3 cables) at 1 kHz, express, decoded on zenoh's receiving thread as the event-driven "
+            f"winch does; {len(stack_path)} and {len(indirect)} of {n} kept (first 10 dropped as warm-up); "
+            "stamp_ns before encode -> subscriber callback after decode, same host clock")
     figs = [
         figure("messages.control_median", "control message one-way between processes, median", m, "us",
                base, bm_, "<= 100", note),
@@ -99,7 +102,7 @@ def messages(n: int) -> list[dict]:
     req = latency_request()
     if req is not None:
         with req:
-            rt = trimmed(bm._run("small", n, 1e-3, False, True, False))
+            rt = trimmed(bm._run("small", n, 1e-3, True, True, True))
         rm, rp = stats_us(rt)
         rbase = "the same path without the request (messages.control_median / _p99)"
         figs += [

@@ -158,6 +158,29 @@ def _waiting_port_handler(sdk, port_name: str):
     class WaitingPortHandler(sdk.PortHandler):
         _poller = None
         _fd = -1
+        _tx = None               # instruction packets held back by hold_writes()
+        tx_failed = False        # the last held-back write failed (its packets never left)
+
+        def hold_writes(self):
+            """Keep the next instruction packets until the next ``readPort``: they then leave in one
+            write (one USB transfer on an RS485 adapter), back-to-back on the bus."""
+            if self._tx is None:
+                self._tx = bytearray()
+
+        def writePort(self, packet):
+            if self._tx is not None:
+                self._tx += bytes(packet)
+                return len(packet)
+            return super().writePort(packet)
+
+        def _flush(self):
+            tx, self._tx = self._tx, None
+            self.tx_failed = False
+            if tx:
+                try:
+                    super().writePort(tx)
+                except (OSError, serial.SerialException):
+                    self.tx_failed = True   # the read then times out; the caller learns of the write
 
         def setupPort(self, cflag_baud):
             self._rx = bytearray()
@@ -168,6 +191,7 @@ def _waiting_port_handler(sdk, port_name: str):
             return ok
 
         def closePort(self):
+            self._tx = None
             self._rx.clear()
             self._poller = None
             super().closePort()
@@ -180,6 +204,8 @@ def _waiting_port_handler(sdk, port_name: str):
             return len(self._rx) + super().getBytesAvailable()
 
         def readPort(self, length):
+            if self._tx is not None:
+                self._flush()
             rx = self._rx
             if not rx:
                 poller = self._poller
@@ -607,10 +633,51 @@ class WinchBus:
         self._errors[dxl_id] = bits
 
     def cycle(self, l2: Sequence[float] | None = None) -> WinchReading:
-        """Write goal lengths ``l2`` (m; None: no write), then read; see `write` and `read`."""
-        if l2 is not None:
-            self.write(l2)
-        return self.read()
+        """Write goal lengths ``l2`` (m; None: no write), then read; see `write` and `read`.
+
+        The GroupSyncWrite and the GroupSyncRead leave in one write (see `cycle_ticks`)."""
+        if l2 is None:
+            return self.read()
+        return self.cycle_ticks(self.l2_to_ticks(l2))
+
+    def cycle_ticks(self, ticks: Sequence[int]) -> WinchReading:
+        """GroupSyncWrite of Goal Position ``ticks`` and GroupSyncRead, both packets in one write to the
+        port (back-to-back on the bus: a sync write has no status packet); the reading's ``stamp_ns``
+        is when they were sent.
+
+        Raises
+        ------
+        BusError
+            The write of the two packets failed, or the read after its retries (the goal then counts
+            as not written: `goal_ticks` keeps the previous one).
+        MotorFault
+            As `read`.
+        """
+        port = self._port
+        hold = getattr(port, "hold_writes", None)
+        if hold is None:                           # a plain SDK port: two writes
+            self.write_ticks(ticks)
+            return self.read()
+        previous = dict(self._goal_ticks)
+        hold()
+        try:
+            self.write_ticks(ticks)
+            reading = self.read()           # its first readPort sends both packets
+        except BusError as exc:
+            if port.tx_failed:              # nothing was sent: say so, not only that no reply came
+                raise BusError(f"{self.port_name}: bus: sync write Goal_Position + sync read: write "
+                               f"failed ({exc})") from exc
+            raise
+        finally:
+            unsent = port._tx is not None   # nothing left the buffer (write_ticks refused the goal)
+            port._tx = None
+            if unsent or port.tx_failed:
+                self._goal_ticks.clear()
+                self._goal_ticks.update(previous)
+        if port.tx_failed:
+            self.counters.bus_errors += 1
+            raise BusError(f"{self.port_name}: bus: sync write Goal_Position + sync read: write failed")
+        return reading
 
     def hold(self) -> WinchReading:
         """Read the present positions and send them back as goals (no SI round trip)."""

@@ -28,7 +28,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def write_config(src: Path, tmp_path: Path) -> Path:
+def write_config(src: Path, tmp_path: Path, inline: bool = True) -> Path:
     """Copy of a robot TOML with a [services] section of its own: free ports, private run_dir."""
     text = src.read_text()
     i = text.find("\n[services")
@@ -45,6 +45,7 @@ camera = "tcp/127.0.0.1:{_free_port()}"
 
 [services.camera]
 source = "sim"
+inline = {'true' if inline else 'false'}
 """
     out = tmp_path / src.name
     out.write_text(text)
@@ -54,12 +55,12 @@ source = "sim"
 class Rig:
     """The test plays the simulator: a FrameRing, a sim_frame publisher, and the camera subprocess."""
 
-    def __init__(self, src: Path, tmp_path: Path, topic: str):
+    def __init__(self, src: Path, tmp_path: Path, topic: str, inline: bool = True):
         from services.common import zenoh_config_for
         from stack import robot as robot_mod
         from stack.framering import FrameRing
 
-        self.path = write_config(src, tmp_path)
+        self.path = write_config(src, tmp_path, inline)
         self.robot = robot_mod.load(self.path)
         self.name = f"cdpr-test-{os.getpid()}-{uuid.uuid4().hex[:8]}-frames"
         cam = self.robot.config["camera"]
@@ -128,9 +129,9 @@ class Rig:
         self.stderr.close()
 
 
-@pytest.fixture
-def led_rig(tmp_path):
-    rig = Rig(CONFIGS / "pisaro2.toml", tmp_path, "pose")
+@pytest.fixture(params=[True, False], ids=["inline", "mailbox"])
+def led_rig(tmp_path, request):
+    rig = Rig(CONFIGS / "pisaro2.toml", tmp_path, "pose", inline=request.param)
     try:
         rig.wait_ready()
         yield rig

@@ -259,14 +259,15 @@ def test_sigterm_exits_zero_and_leaves_torque_on(stack):
 
 
 def test_event_driven_writes_each_goal_as_it_arrives(tmp_path):
-    """With ``event_driven`` every goal is written in a cycle of its own, although the bus rate is only
-    5 Hz: polled at that rate, 1 goal in 10 of a 50 Hz stream would reach the bus."""
+    """With ``event_driven`` every goal is written as it arrives, although the bus is read (and the state
+    published) at only 5 Hz: polled at that rate, 1 goal in 10 of a 50 Hz stream would reach the bus."""
     with _winch_service(tmp_path, {"rate_hz = 200.0\ngoal_timeout_ms = 50.0\n":
                                    "rate_hz = 5.0\ngoal_timeout_ms = 50.0\nevent_driven = true\n"}) as s:
         cfg = s.robot.config["services"]["winch"]
-        assert cfg["event_driven"] is True
+        assert cfg["event_driven"] is True and cfg["rate_hz"] == 5.0
         start = s.position()
-        written = {}
+        applied0 = s.counter("goals_applied")
+        between0 = s.counter("goal_writes_between_reads")
         states = []
         sub = transport.Latest(s.session, messages.winch_state(s.robot.name), messages.WINCH_STATE,
                                dims={"n": 3}, on_message=lambda rec: states.append(rec.msg))
@@ -274,22 +275,24 @@ def test_event_driven_writes_each_goal_as_it_arrives(tmp_path):
             sent = []
             for k in range(50):
                 stamp = now_ns()
-                s.goal.put(stamp_ns=stamp, l2=[float(x) for x in start + 0.0002 * k * np.array([1, -1, 1])],
-                           mode="position")
+                goal = start + 0.0002 * k * np.array([1, -1, 1])
+                s.goal.put(stamp_ns=stamp, l2=[float(x) for x in goal], mode="position")
                 sent.append(stamp)
                 time.sleep(0.02)
-            time.sleep(0.3)
+            applied = s.wait_counter("goals_applied", applied0 + 44)
+            between = s.counter("goal_writes_between_reads") - between0
         finally:
             sub.close()
-        for m in states:
+        print(f"\nevent-driven winch: {applied - applied0} of {len(sent)} goals written, {between} of them "
+              f"between two reads; {len(states)} states (bus read at {cfg['rate_hz']:g} Hz)")
+        assert applied - applied0 >= 0.9 * len(sent), s.log()
+        assert between >= 0.7 * len(sent)                   # most were written without a read
+        assert len(states) < 0.5 * len(sent)                # the state stays at the bus rate
+        ticks = [s.emulator.command("read", id=i, name="Goal_Position") for i in (1, 2, 3)]
+        assert ticks == [round(d / M_PER_TICK) for d in 0.0002 * 49 * np.array([1, -1, 1])]  # the last goal
+        for m in states:                                    # each state names a goal and its first write
             if m.goal_stamp_ns is not None:
-                written[int(m.goal_stamp_ns)] = int(m.written_ns)
-        got = [t for t in sent if t in written]
-        print(f"\nevent-driven winch: {len(got)} of {len(sent)} goals written, each in its own cycle "
-              f"(bus rate {cfg['rate_hz']:g} Hz)")
-        assert cfg["rate_hz"] == 5.0
-        assert len(got) >= 0.9 * len(sent), (len(got), s.log())
-        assert all(written[t] >= t for t in got)          # written after it was stamped
+                assert int(m.goal_stamp_ns) in sent and m.goal_stamp_ns <= m.written_ns <= m.stamp_ns
 
 
 def test_reboot_policy_keeps_torque_off_after_a_lost_turn_count_and_loses_no_goal():

@@ -94,3 +94,47 @@ def test_a_failed_sync_read_does_not_leave_replies_for_the_next_request(emulator
         emulator.command("clear_faults")
         bus.close("torque_off")
 
+
+
+def test_cycle_sends_the_goal_and_the_read_in_one_write_and_a_failed_write_keeps_the_old_goal(emulator):
+    """cycle_ticks: GroupSyncWrite and GroupSyncRead leave in one write to the port (one USB transfer
+    on an adapter); the read is answered and the goal applied. A write that fails raises BusError and
+    the goal counts as not sent."""
+    import serial
+
+    from stack.devices.dynamixel import WinchBus
+    from stack.errors import BusError
+
+    emulator.command("reset")
+    bus = WinchBus(emulator.path, 1_000_000, IDS, radius_m=0.03, zero_l2_m=ZERO, direction=(1.0, 1.0, 1.0),
+                   retries=0)
+    ser = bus._port.ser
+    real_write, writes, fail = ser.write, [], [False]
+
+    def counting_write(data):
+        if fail[0]:
+            raise serial.SerialException("write failed (test)")
+        writes.append(bytes(data))
+        return real_write(data)
+
+    ser.write = counting_write
+    try:
+        ticks = [120, -80, 40]
+        reading = bus.cycle_ticks(ticks)
+        assert len(writes) == 1 and writes[0].count(b"\xff\xff\xfd\x00") == 2   # two packets, one write
+        assert [emulator.command("read", id=i, name="Goal_Position") for i in IDS] == ticks
+        assert bus.goal_ticks == tuple(ticks) and len(reading.ticks) == 3
+        writes.clear()
+        bus.write_ticks([121, -81, 41])
+        bus.read()
+        assert len(writes) == 2                                                # as before: two writes
+        fail[0] = True
+        with pytest.raises(BusError, match="write failed"):
+            bus.cycle_ticks([500, 500, 500])
+        assert bus.goal_ticks == (121, -81, 41)                                # the old goal stands
+        fail[0] = False
+        bus.cycle_ticks([122, -82, 42])                                        # the port works again
+        assert [emulator.command("read", id=i, name="Goal_Position") for i in IDS] == [122, -82, 42]
+    finally:
+        ser.write = real_write
+        bus.close("torque_off")
