@@ -18,7 +18,8 @@ so a service never hangs at exit.
 
 Real-time settings (``[services.realtime]``, see :func:`apply_realtime`) are applied before the session
 opens (timer slack, the PM QoS CPU latency request, inherited or held by every thread) and after it
-(SCHED_FIFO for the service's own loop thread only, never for Zenoh's threads). What was granted goes to
+(SCHED_FIFO for the service's own loop thread only, or with ``fifo_scope = "process"`` for every thread
+from the start). What was granted goes to
 the log and to the status counters ``rt_fifo_priority`` (0: none) and ``rt_cpu_latency_us`` (absent: no
 request held). Exit status: 0 on a clean stop, 2 on a config error, 1 on a failure.
 """
@@ -257,13 +258,24 @@ def apply_realtime(name: str, robot, stage: str, got: _Realtime | None = None,
     """Apply ``[services.realtime]`` for service ``name``; never raises for a refused privilege.
 
     ``stage="process"`` (before the Zenoh session opens, so its threads inherit): timer slack and the
-    CPU latency request (:class:`stack.clock.CpuLatencyRequest`). ``stage="loop"`` (in the thread that
-    runs the service's loop, after the session is open): SCHED_FIFO at ``fifo_priority[name]``. A refusal
+    CPU latency request (:class:`stack.clock.CpuLatencyRequest`); SCHED_FIFO at ``fifo_priority[name]``
+    with ``fifo_scope = "process"`` (every thread, Zenoh's too, as systemd's ``CPUSchedulingPolicy``).
+    ``stage="loop"`` (in the thread that runs the service's loop, after the session is open):
+    SCHED_FIFO with ``fifo_scope = "loop"`` (the default: that thread only). A refusal
     is logged as a warning and the service runs on unprivileged: it is a latency setting, not a safety
     one. ``device`` replaces ``/dev/cpu_dma_latency`` (tests).
     """
     rt = (robot.config.get("services") or {}).get("realtime") or {}
     got = got if got is not None else _Realtime()
+    prio = (rt.get("fifo_priority") or {}).get(name)
+    scope = rt.get("fifo_scope", "loop")
+    if prio and stage == ("process" if scope == "process" else "loop"):
+        granted = try_realtime(int(prio))
+        if "SCHED_FIFO" in granted:
+            got.fifo_priority = int(prio)
+            got.notes.append(f"SCHED_FIFO {prio} on " + ("every thread" if scope == "process" else "the loop thread"))
+        else:
+            log.warning("%s: SCHED_FIFO %d not permitted: the loop runs SCHED_OTHER", name, prio)
     if stage == "process":
         slack = int(rt.get("timer_slack_ns", 1))
         if set_timer_slack(slack):
@@ -276,15 +288,6 @@ def apply_realtime(name: str, robot, stage: str, got: _Realtime | None = None,
             else:
                 log.warning("%s: no CPU latency request (%s): running with the idle states' wake-up cost",
                             name, got.request.detail)
-    else:
-        prio = (rt.get("fifo_priority") or {}).get(name)
-        if prio:
-            granted = try_realtime(int(prio))
-            if "SCHED_FIFO" in granted:
-                got.fifo_priority = int(prio)
-                got.notes.append(f"SCHED_FIFO {prio} on the loop thread")
-            else:
-                log.warning("%s: SCHED_FIFO %d not permitted: the loop runs SCHED_OTHER", name, prio)
     return got
 
 

@@ -22,7 +22,9 @@ State machine
   and reaches its command (and zero, when the stick is released) at the acceleration limit.
 
 Timing: ticks on absolute deadlines at ``[control].rate_hz`` (``stack.clock.Rate``), or with
-``[services.control].event_mode`` once per new pose (at the camera rate).
+``[services.control].event_mode`` once per new pose (at the camera rate), on the thread that delivers
+the pose (Zenoh's receiving thread); the service loop then only ticks when no pose came for
+``max_pose_age_ms`` (the law holds on the stale pose) and re-raises a tick's failure.
 """
 
 from __future__ import annotations
@@ -289,12 +291,41 @@ def run(ctx: ServiceContext) -> None:
     event_mode = bool(svc.get("event_mode", False))
     cam_rate = float((r.config.get("camera") or {}).get("rate_hz", 100.0))
     ctl = Controller(r, svc, period_s=(1.0 / cam_rate) if event_mode else 1.0 / r.config["control"]["rate_hz"])
+    looping = threading.Event()        # set once everything the tick uses exists
+    tick_lock = threading.Lock()       # one tick at a time: the pose's thread or the loop's
+    failure: list[BaseException] = []
+    last_tick = [math.inf]
+
+    max_pose_age_ns = int(ctl.limits.max_age_s["pose"] * 1e9)
+    tick_end_ns = [0]
+
+    def on_pose(rec) -> None:
+        """Event mode: the tick runs on the thread that delivered the pose (zenoh's receiving thread:
+        no hand-over to the loop, one thread wake-up less per pose).
+
+        A pose exposed before the previous tick ended and stale by now waited behind a long tick (a
+        trajectory being checked at a start; zenoh delivers to this thread in order): it is skipped, counted as ``poses_skipped``, and the
+        fresher ones queued behind it tick; were none to come, the loop's own tick holds on the stale
+        pose after ``max_pose_age_ms``. Poses still fresh are never skipped."""
+        with tick_lock:
+            if not looping.is_set() or failure or ctx.stop.is_set():
+                return
+            if rec.msg.stamp_ns < tick_end_ns[0] and now_ns() - rec.msg.stamp_ns > max_pose_age_ns:
+                ctx.count("poses_skipped")
+                return
+            try:
+                step(0.0)
+            except Exception as exc:       # the loop re-raises it: the service fails as it would inline
+                failure.append(exc)
+            tick_end_ns[0] = now_ns()
+
     # inputs are read once per tick: polled subscribers cost nothing per message; the pose is a
-    # callback subscriber only in event mode, where its arrival starts the tick
-    # (decoded on zenoh's receiving thread, which then wakes this loop: one thread hand-over per pose)
-    pose = ctx.latest(messages.pose(name), messages.POSE, polled=not (event_mode and r.planar),
-                      direct=event_mode and r.planar)
-    tag = (ctx.latest(messages.pose_tag(name), messages.POSE_TAG, polled=not event_mode, direct=event_mode)
+    # callback subscriber only in event mode, where its arrival runs the tick
+    planar_event = event_mode and r.planar
+    pose = ctx.latest(messages.pose(name), messages.POSE, polled=not planar_event,
+                      direct=planar_event, on_message=on_pose if planar_event else None)
+    tag = (ctx.latest(messages.pose_tag(name), messages.POSE_TAG, polled=not event_mode, direct=event_mode,
+                      on_message=on_pose if event_mode else None)
            if not r.planar else None)
     vel = ctx.latest(messages.imu_velocity(name), messages.VELOCITY, polled=True)
     wst = ctx.latest(messages.winch_state(name), messages.WINCH_STATE, polled=True)
@@ -320,78 +351,94 @@ def run(ctx: ServiceContext) -> None:
     last_status = 0.0
     step_s = 0.0
     t_prev = time.monotonic()
-    last_seq = None
     last_event = ""
+
+    def step(info_late: float) -> None:
+        """One tick: inputs, liveliness, commands, the law and its supervisor, the goal, the status."""
+        nonlocal t_prev, last_status, step_s, last_event, watched
+        t_start = time.monotonic()
+        last_tick[0] = t_start
+        dt = t_start - t_prev
+        t_prev = t_start
+        now_w = now_ns()
+        # ---- inputs
+        p, v, w, tc = pose_sub.get(), vel.get(), wst.get(), tele.get()
+        ages = {"pose": _age(p, now_w), "velocity": _age(v, now_w), "winch": _age(w, now_w)}
+        present = None if w is None else np.asarray(w.position_m, float)
+        X = None if (p is None or not r.planar) else np.asarray(p.X, float)
+        valid = bool(p.valid) if p is not None else False
+        vflags = int(v.flags) if v is not None else 0
+        if v is not None and vflags & messages.VELOCITY_FLAGS["stale"]:
+            ages["velocity"] = math.inf
+        doubts = {"velocity": _velocity_doubt(vflags), "winch": _winch_doubt(w, r)}
+        teleop = None
+        if tc is not None and _age(tc, now_w) < 0.25:
+            teleop = np.asarray(tc.vel, float)
+        m = Measurements(X=X if valid else None, Xdot=None if v is None else np.asarray(v.Xdot, float),
+                         l2=present, teleop=teleop,
+                         cMo=None if (tag is None or p is None) else np.asarray(p.cMo, float),
+                         o=None if (tag is None or p is None) else np.asarray(p.o, float))
+        # ---- liveliness and e-stop
+        alive = watcher.alive()
+        watched |= alive & {"camera", "imu", "winch", "teleop"}
+        dead = next((s for s in sorted(watched) if s not in alive), None)
+        if dead:
+            watched.discard(dead)
+            if dead == "teleop" and ctl.mode != "teleop":   # only teleoperation depends on it
+                ctx.log.warning("teleop service lost (not in use)")
+                dead = None
+        # ---- commands
+        with lock:
+            pending, commands[:] = list(commands), []
+        for c in pending:
+            _apply_command(ctx, ctl, c, t_start, X if valid else None, present)
+        if ctx.estop.is_set():          # after the commands: an arm + start cannot run a tick
+            ctl.hold(f"e-stop ({ctx.estop_reason})", present)
+        n_events = len(ctl.events)
+        goal, gmode = ctl.tick(t_start, dt, m, ages, present, valid_pose=valid, dead=dead, doubts=doubts)
+        if len(ctl.events) != n_events or (ctl.events and ctl.events[-1] != last_event):
+            last_event = ctl.events[-1] if ctl.events else ""
+            ctx.log.warning("%s", last_event)
+        if goal is not None:
+            goal_pub.put(l2=goal, mode=gmode, stamp_ns=now_w)
+            ctx.count("goals")
+        step_s = time.monotonic() - t_start
+        if t_start - last_status >= 0.05:
+            last_status = t_start
+            status_pub.put(mode=ctl.mode, armed=ctl.armed, hold_cause=ctl.hold_cause, tensions=ctl.last_tau,
+                           tensions_est=ctl.tensions_estimate(), clamps=ctl.clamps, overruns=rate.overruns,
+                           period_s=period, step_s=step_s, lateness_s=info_late,
+                           counters={**ctx.counters, "setpoint_limited": ctl.setpoint_limited}, stamp_ns=now_w,
+                           **ctl.trajectory_status(t_start, now_w))
+        ctx.state = "holding" if ctl.law is None else "running"
+        ctx.watchdog()
+        last_tick[0] = time.monotonic()    # the loop's own tick counts from the end of a (long) tick
+
     ctx.ready()
-    ctx.log.info("control of %s at %.0f Hz%s", name, rate_hz, " (event mode)" if event_mode else "")
+    ctx.log.info("control of %s at %.0f Hz%s", name, rate_hz,
+                 " (event mode: a tick per pose, on the pose's thread)" if event_mode else "")
+    max_pose_age = ctl.limits.max_age_s["pose"]
     try:
-        while not ctx.stop.is_set():
-            if event_mode:
-                got = pose_sub.wait_new(timeout_s=ctl.limits.max_age_s["pose"], after_seq=last_seq)
-                if got is not None:
-                    last_seq = int(got.seq)
-                info_late = 0.0
-            else:
+        if event_mode:
+            last_tick[0] = time.monotonic()
+            looping.set()
+            while not ctx.stop.wait(min(0.05, max_pose_age / 2)):
+                ctx.watchdog()
+                if failure:
+                    raise failure[0]
+                # no pose for max_age: tick from here, the law holds on the stale pose
+                with tick_lock:
+                    if time.monotonic() - last_tick[0] >= max_pose_age:
+                        step(0.0)
+        else:
+            while not ctx.stop.is_set():
                 info = rate.sleep(ctx.stop)
                 if info is None:
                     break
-                info_late = info.lateness_s
-            t_start = time.monotonic()
-            dt = t_start - t_prev
-            t_prev = t_start
-            now_w = now_ns()
-            # ---- inputs
-            p, v, w, tc = pose_sub.get(), vel.get(), wst.get(), tele.get()
-            ages = {"pose": _age(p, now_w), "velocity": _age(v, now_w), "winch": _age(w, now_w)}
-            present = None if w is None else np.asarray(w.position_m, float)
-            X = None if (p is None or not r.planar) else np.asarray(p.X, float)
-            valid = bool(p.valid) if p is not None else False
-            vflags = int(v.flags) if v is not None else 0
-            if v is not None and vflags & messages.VELOCITY_FLAGS["stale"]:
-                ages["velocity"] = math.inf
-            doubts = {"velocity": _velocity_doubt(vflags), "winch": _winch_doubt(w, r)}
-            teleop = None
-            if tc is not None and _age(tc, now_w) < 0.25:
-                teleop = np.asarray(tc.vel, float)
-            m = Measurements(X=X if valid else None, Xdot=None if v is None else np.asarray(v.Xdot, float),
-                             l2=present, teleop=teleop,
-                             cMo=None if (tag is None or p is None) else np.asarray(p.cMo, float),
-                             o=None if (tag is None or p is None) else np.asarray(p.o, float))
-            # ---- liveliness and e-stop
-            alive = watcher.alive()
-            watched |= alive & {"camera", "imu", "winch", "teleop"}
-            dead = next((s for s in sorted(watched) if s not in alive), None)
-            if dead:
-                watched.discard(dead)
-                if dead == "teleop" and ctl.mode != "teleop":   # only teleoperation depends on it
-                    ctx.log.warning("teleop service lost (not in use)")
-                    dead = None
-            # ---- commands
-            with lock:
-                pending, commands[:] = list(commands), []
-            for c in pending:
-                _apply_command(ctx, ctl, c, t_start, X if valid else None, present)
-            if ctx.estop.is_set():          # after the commands: an arm + start cannot run a tick
-                ctl.hold(f"e-stop ({ctx.estop_reason})", present)
-            n_events = len(ctl.events)
-            goal, gmode = ctl.tick(t_start, dt, m, ages, present, valid_pose=valid, dead=dead, doubts=doubts)
-            if len(ctl.events) != n_events or (ctl.events and ctl.events[-1] != last_event):
-                last_event = ctl.events[-1] if ctl.events else ""
-                ctx.log.warning("%s", last_event)
-            if goal is not None:
-                goal_pub.put(l2=goal, mode=gmode, stamp_ns=now_w)
-                ctx.count("goals")
-            step_s = time.monotonic() - t_start
-            if t_start - last_status >= 0.05:
-                last_status = t_start
-                status_pub.put(mode=ctl.mode, armed=ctl.armed, hold_cause=ctl.hold_cause, tensions=ctl.last_tau,
-                               tensions_est=ctl.tensions_estimate(), clamps=ctl.clamps, overruns=rate.overruns,
-                               period_s=period, step_s=step_s, lateness_s=info_late,
-                               counters={**ctx.counters, "setpoint_limited": ctl.setpoint_limited}, stamp_ns=now_w,
-                               **ctl.trajectory_status(t_start, now_w))
-            ctx.state = "holding" if ctl.law is None else "running"
-            ctx.watchdog()
+                step(info.lateness_s)
     finally:
+        with tick_lock:                # a tick on the pose's thread finishes; none starts after this
+            looping.clear()
         watcher.close()
 
 

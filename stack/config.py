@@ -385,6 +385,9 @@ ROBOT_SCHEMA: dict = {
             "fifo_priority": Field("map[int]", "service -> SCHED_FIFO priority of its loop thread, where "
                                    "permitted", required=False, default={}, min=1, max=98,
                                    choices=("sim", "camera", "imu", "control", "winch", "teleop", "router")),
+            "fifo_scope": Field("str", "loop: SCHED_FIFO for the service's loop thread only; process: for every "
+                                "thread of it, Zenoh's included (as systemd's CPUSchedulingPolicy)", required=False,
+                                default="loop", choices=("loop", "process")),
             "timer_slack_ns": Field("int", "timer slack of every service's threads (prctl PR_SET_TIMERSLACK; "
                                     "Linux's default is 50 000)", required=False, default=1, min=1,
                                     max=50_000_000),

@@ -50,9 +50,17 @@ def _free_ports(n: int) -> list[int]:
     return ports
 
 
-REALTIME = {"cpu_dma_latency_us": 0, "fifo_priority": {"camera": 50, "imu": 50, "control": 60, "winch": 55}}
+REALTIME = {"cpu_dma_latency_us": 0, "fifo_scope": "process",
+            "fifo_priority": {"camera": 50, "imu": 50, "control": 60, "winch": 55}}
 """The ``[services.realtime]`` of the deployment (the commented table in configs/pisaro2.toml) for the
 stacks run with real-time settings."""
+
+
+def _toml(v) -> str:
+    """A TOML value: a string, a number, or an inline table of them."""
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml(x)}" for k, x in v.items()) + "}"
+    return f'"{v}"' if isinstance(v, str) else str(v)
 
 
 def private_config(directory: Path, event_mode: bool, base: str = "pisaro2", realtime: dict | None = None) -> Path:
@@ -75,9 +83,7 @@ def private_config(directory: Path, event_mode: bool, base: str = "pisaro2", rea
     if n != 1:
         raise RuntimeError("configs/pisaro2.toml: no [services.winch] goal_timeout_ms line to add event_driven to")
     if realtime:
-        prio = ", ".join(f"{k} = {v}" for k, v in realtime.get("fifo_priority", {}).items())
-        rows = [f"{k} = {v}" for k, v in realtime.items() if k != "fifo_priority"]
-        rows += [f"fifo_priority = {{{prio}}}"] if prio else []
+        rows = [f"{k} = {_toml(v)}" for k, v in realtime.items()]
         text, n = re.subn(r"^\[services\.endpoints\]$", "[services.realtime]\n" + "\n".join(rows)
                           + "\n\n[services.endpoints]", text, count=1, flags=re.M)
         if n != 1:
@@ -315,7 +321,7 @@ def run_stacks(cpu_window_s: float = 10.0, e2e_window_s: float = 5.0, log=print)
         figs.append(figure(f"stack.rss_{name}", f"RSS of service {name} (with its child processes)",
                            po_u[name][1], "MiB", "event-mode stack", ev_u.get(name, (None, None))[1], None))
     if rt_ok:
-        rtext = ("[services.realtime] " + ", ".join(f"{k} = {v}" for k, v in REALTIME.items())
+        rtext = ("[services.realtime] " + ", ".join(f"{k} = {_toml(v)}" for k, v in REALTIME.items())
                  + f"; event mode: {len(ev_rt['bus'])} goals written, {state(ev_rt)}")
         rbase = "the same event-mode stack without the real-time settings (e2e.exposure_to_bus_*)"
         figs.append(figure("e2e.exposure_to_bus_median_rt", "exposure -> winch goal written on the bus, event "

@@ -90,8 +90,9 @@ class Log:
 class Rig:
     """A running stack, a session of the test and recorders of the keys the checks need."""
 
-    def __init__(self, tmp_path, tolerant: bool = False):
-        self.cfg = private_config(tmp_path, tolerant=tolerant)  # default: the deployment input ages
+    def __init__(self, tmp_path, tolerant: bool = False, replace: dict | None = None):
+        # default: the deployment input ages
+        self.cfg = private_config(tmp_path, tolerant=tolerant, replace=replace)
         self.robot = robot_mod.load(self.cfg)
         self.name = self.robot.name
         self.lines: list[str] = []
@@ -395,6 +396,43 @@ def test_frame_faults_from_the_sim_switch(tmp_path):
             assert after_stale < HOLD_BOUND_S, fault
         health = {x[1]: x[3] for x in r.health.snapshot()}
         assert health["sim"].get("fault_camera_freeze") == 1 and health["sim"].get("fault_camera_occlude") == 1
+
+
+EVENT_MODE = {r"^event_mode = false$": "event_mode = true",
+              r"^(goal_timeout_ms = .*)$": r"\1\nevent_driven = true"}
+"""Config lines of the event mode: control ticks on each pose, the winch writes each goal as it arrives."""
+
+
+def test_event_mode_ticks_on_each_pose_and_holds_when_the_frames_stop(tmp_path):
+    """In event mode the tick runs on the pose's thread: about one goal per pose, each stamped after its
+    pose; when the frames stop, the service loop's own tick holds on the stale pose."""
+    with rig(tmp_path, replace=EVENT_MODE) as r:
+        assert r.robot.config["services"]["control"]["event_mode"] is True
+        assert r.robot.config["services"]["winch"]["event_driven"] is True
+        r.start_dvs()
+        t0 = time.time_ns()
+        assert r.goals.wait(lambda it: it[-1][0] > t0 + 1_000_000_000, 10.0)
+        t1 = time.time_ns()
+        poses = [p for p in r.poses.snapshot() if t0 <= p[0] <= t1]
+        goals = [g for g in r.goals.snapshot() if t0 <= g[0] <= t1]     # running or holding: a tick each
+        ratio = len(goals) / max(1, len(poses))
+        exposures = sorted(p[1] for p in poses)
+        # a goal's tick starts after the exposure of the pose it was computed from
+        first = exposures[0] if exposures else t1
+        late = [g for g in goals if g[1] < first]
+        print(f"event mode: {len(goals)} goals for {len(poses)} poses in 1 s (ratio {ratio:.2f})")
+        assert len(poses) > 50 and 0.8 <= ratio <= 1.2, (len(goals), len(poses))
+        assert len(late) <= 2
+        r.start_dvs()                          # running again (a loaded machine may have held it meanwhile)
+        t_fault = time.time_ns()
+        r.set_fault("drop", reason="test")
+        h = r.wait_hold_goal(t_fault)
+        cause = r.hold_cause_after(t_fault)
+        assert "stale pose" in cause, cause
+        dev = r.check_goals_after_hold(h, settle_goals=20)       # asserts the hold's step bounds
+        print(f"event mode, frames dropped: hold '{cause}', goal change {1e3 * dev['from_last_goal']:.3f} mm")
+        r.set_fault("none")
+        r.wait_fresh_valid_pose(time.time_ns())
 
 
 def test_estop_holds_control_and_winch_and_rearm_needs_release_and_arm(tmp_path):

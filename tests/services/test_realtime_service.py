@@ -1,4 +1,5 @@
-"""[services.realtime] in a real service process: SCHED_FIFO on the loop thread only, the CPU latency
+"""[services.realtime] in a real service process: SCHED_FIFO on the loop thread only (or on every thread
+with fifo_scope = "process"), the CPU latency
 request held for the process's life, timer slack on every thread, all reported in the status counters.
 
 The teleop service is used (it needs no simulator: controller events come over --inject). Privileges
@@ -14,6 +15,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from stack import messages
 
 from .stackutil import private_config
@@ -23,17 +26,18 @@ ROOT = Path(__file__).resolve().parents[2]
 DEV = "/dev/cpu_dma_latency"
 
 
-def _threads(pid: int) -> dict[int, tuple[int, int, int]]:
-    """tid -> (scheduling policy, priority, timer slack ns or -1) of every thread of ``pid``."""
+def _threads(pid: int) -> dict[int, tuple[int, int, int, str]]:
+    """tid -> (scheduling policy, priority, timer slack ns or -1, name) of every thread of ``pid``."""
     out = {}
     for tid in os.listdir(f"/proc/{pid}/task"):
         try:
             pol = os.sched_getscheduler(int(tid))
             prio = os.sched_getparam(int(tid)).sched_priority
+            comm = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
             slack = int(Path(f"/proc/{pid}/timerslack_ns").read_text()) if int(tid) == pid else -1
         except (OSError, ValueError):
             continue
-        out[int(tid)] = (pol, prio, slack)
+        out[int(tid)] = (pol, prio, slack, comm)
     return out
 
 
@@ -47,7 +51,8 @@ def _holds(pid: int, path: str) -> bool:
     return False
 
 
-def test_realtime_settings_in_a_service(tmp_path):
+@pytest.mark.parametrize("scope", ["loop", "process"])
+def test_realtime_settings_in_a_service(tmp_path, scope):
     from services.common import zenoh_config_for
     from stack import robot as robot_mod
     from stack import transport
@@ -55,7 +60,7 @@ def test_realtime_settings_in_a_service(tmp_path):
     cfg = private_config(tmp_path, "pisaro2", tolerant=False, replace={
         r"^# \[services\.realtime\]$": "[services.realtime]",
         r"^# cpu_dma_latency_us = 0 .*$": "cpu_dma_latency_us = 0",
-        r"^# fifo_priority = .*$": "fifo_priority = {teleop = 20}\ntimer_slack_ns = 2000",
+        r"^# fifo_priority = .*$": f"fifo_priority = {{teleop = 20}}\nfifo_scope = \"{scope}\"\ntimer_slack_ns = 2000",
     })
     robot = robot_mod.load(cfg)
     assert robot.config["services"]["realtime"]["fifo_priority"] == {"teleop": 20}
@@ -85,11 +90,17 @@ def test_realtime_settings_in_a_service(tmp_path):
             rc = proc.wait(20)
     text = log_path.read_text()
     assert rc == 0, text[-2000:]
-    fifo = [tid for tid, (pol, _, _) in threads.items() if pol == os.SCHED_FIFO]
+    fifo = [tid for tid, (pol, *_) in threads.items() if pol == os.SCHED_FIFO]
     assert len(threads) > 3          # the loop thread, zenoh's threads, the callback and status threads
     if root:
         assert counters["rt_fifo_priority"] == 20
-        assert fifo == [proc.pid], f"only the loop thread is SCHED_FIFO, got {fifo} of {sorted(threads)}"
+        if scope == "loop":
+            assert fifo == [proc.pid], f"only the loop thread is SCHED_FIFO, got {fifo} of {sorted(threads)}"
+        else:
+            # every thread started after the setting (Zenoh's runtimes: rx-0, tx-0, ...); a BLAS pool
+            # started at numpy's import is not the service's
+            zenoh = [tid for tid, t in threads.items() if t[3].split("-")[0] in ("rx", "tx", "net", "acc", "app")]
+            assert zenoh and set(zenoh) <= set(fifo) and proc.pid in fifo, threads
         assert threads[proc.pid][1] == 20
         # the loop thread's slack: Linux gives SCHED_FIFO threads none (0) on recent kernels, else ours
         assert threads[proc.pid][2] in (0, 2000)
