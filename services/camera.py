@@ -9,13 +9,15 @@ Frame sources (``[services.camera].source``, or ``sim`` whenever ``--sim`` is gi
 - ``v4l2:/dev/videoN`` or ``opencv:N``: ``cv2.VideoCapture`` in a grab thread, stamped at grab time.
 - ``plugin:<module>:<factory>``: a vendor SDK source, ``factory(ctx, post) -> FrameSource``.
 
-By default (``[services.camera].inline = true``) each frame is processed on the thread that delivers
-it (Zenoh's receive thread for ``sim``, the grab thread for a camera): no hand-over, one thread wake-up
-less per frame. A frame that arrives while the previous one is still being processed waits for it
-(the source's own buffering bounds the backlog: Zenoh's queue, the driver's buffers). An exception
-in the processing is re-raised by the service loop, which then fails as it would without inline.
-With ``inline = false`` sources post into a :class:`Mailbox` of depth 1, so the processing loop always
-takes the newest frame; replaced frames are counted as ``frames_dropped``. A ring frame is processed in place
+With the ``sim`` source, by default (``[services.camera].inline``, true for ``sim``, false for the
+others) each frame is processed on the thread that delivers it, Zenoh's receiving thread: no hand-over,
+one thread wake-up less per frame. A frame that arrives while the previous one is still being processed
+waits for it; ring slots overwritten meanwhile are skipped (``frames_overwritten``). An exception in the
+processing is re-raised by the service loop, which then fails as it would without inline, and a frame
+processed for more than `STUCK_S` stops the systemd watchdog feed. Otherwise (the default for a camera
+driver or a vendor SDK, whose callbacks must return quickly) sources post into a :class:`Mailbox` of
+depth 1, so the processing loop always takes the newest frame; replaced frames are counted as
+``frames_dropped``. A ring frame is processed in place
 and its slot is checked again afterwards (seqlock, :meth:`FrameRing.valid`): a frame overwritten
 during processing is dropped (``frames_torn``), one already gone when fetched is counted as
 ``frames_overwritten``.
@@ -57,6 +59,9 @@ MAX_OUT_OF_PLANE_M = 0.1
 
 WAIT_S = 0.1
 """Longest wait for a frame before the loop feeds the watchdog and checks for stop (s)."""
+
+STUCK_S = 1.0
+"""Inline processing: a frame processed for longer than this stops the watchdog feed (s)."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -128,9 +133,10 @@ class Mailbox:
 class FrameSource(Protocol):
     """What the loop needs of a frame source (the seam for a vendor SDK plug-in).
 
-    A source posts items into the mailbox from its own thread (or zenoh callback) once started;
-    ``fetch(item)`` runs on the processing loop and turns an item into a :class:`Frame`, or None
-    when the frame is not available any more (the source counts why).
+    A source posts items through the ``post`` callable it was made with, from its own thread (or a
+    zenoh callback), once started: into the mailbox, or with ``inline`` straight into the processing,
+    on that thread. ``fetch(item)`` turns an item into a :class:`Frame`, or None when the frame is not
+    available any more (the source counts why).
     """
 
     def start(self) -> None: ...
@@ -410,7 +416,10 @@ def run(ctx) -> None:
         raise ConfigError(ctx.robot.source, "camera.mode", f"one of {sorted(PIPELINES)}")
     pipeline = PIPELINES[mode](ctx)
     responder = transport.serve_latest(ctx.session, pipeline.key, pipeline.pub)
-    inline = bool((ctx.svc_cfg.get("camera") or {}).get("inline", True))
+    inline = (ctx.svc_cfg.get("camera") or {}).get("inline")
+    if inline is None:                  # by default only where the delivering thread is zenoh's (sim)
+        inline = ctx.sim or str((ctx.svc_cfg.get("camera") or {}).get("source", "sim")) == "sim"
+    processing_since = [None]           # monotonic start of the frame being processed inline
     box = Mailbox()
     busy = threading.Lock()
     failure: list[BaseException] = []
@@ -435,10 +444,14 @@ def run(ctx) -> None:
         with busy:
             if closing[0] or failure:
                 return
+            ctx.realtime_here()           # the processing thread gets the loop's priority
+            processing_since[0] = time.monotonic()
             try:
                 handle(item)
             except Exception as exc:      # the loop re-raises it: the service fails as without inline
                 failure.append(exc)
+            finally:
+                processing_since[0] = None
 
     source = make_source(ctx, on_item if inline else box.post)
     try:
@@ -447,12 +460,17 @@ def run(ctx) -> None:
         log.info("camera: %s, source %s%s", mode, type(source).__name__,
                  ", frames processed as they arrive" if inline else "")
         while not ctx.stop.is_set():
-            ctx.watchdog()
             if inline:
                 if failure:
                     raise failure[0]
+                since = processing_since[0]
+                # a frame stuck in processing (a hung plug-in, a driver call that never returns) starves the
+                # systemd watchdog, which then restarts the service, as it would the loop's own hang
+                if since is None or time.monotonic() - since < STUCK_S:
+                    ctx.watchdog()
                 ctx.stop.wait(WAIT_S)
                 continue
+            ctx.watchdog()
             item = box.take(WAIT_S)
             ctx.counters["frames_dropped"] = box.dropped
             if item is not None:

@@ -122,6 +122,7 @@ class ServiceContext:
         self.counters: dict[str, int] = {}
         self.state = "starting"
         self.realtime: _Realtime | None = None
+        self._rt_threads: set[int] = set()
         self._latest: list[transport.Latest] = []
         self._estop_callbacks: list[Callable[[str], None]] = []
         self._notifier = _Notifier()
@@ -191,7 +192,8 @@ class ServiceContext:
 
         Called by the service's loop thread once everything is declared: the loop thread gets its
         SCHED_FIFO priority here (``[services.realtime].fifo_priority``), so neither Zenoh's threads nor
-        the callback threads of the subscribers declared before inherit it.
+        the callback threads of the subscribers declared before inherit it; work done on a thread the
+        service did not start gets it with :meth:`realtime_here`.
         """
         if self.realtime is not None:
             apply_realtime(self.name, self.robot, "loop", self.realtime)
@@ -201,6 +203,18 @@ class ServiceContext:
         self.state = "running"
         self._notifier.send("READY=1")
         self.publish_status()
+
+    def realtime_here(self) -> None:
+        """Give the calling thread the loop thread's SCHED_FIFO (``fifo_scope = "loop"``), once per thread:
+        for the work a service does on a thread it did not start (a frame processed on zenoh's
+        receiving thread, a control tick on the pose's thread). Nothing with ``fifo_scope = "process"``
+        (every thread has it already) or without ``[services.realtime]``."""
+        if self.realtime is None:
+            return
+        tid = threading.get_native_id()
+        if tid not in self._rt_threads:
+            self._rt_threads.add(tid)
+            apply_realtime(self.name, self.robot, "loop", self.realtime)
 
     def watchdog(self) -> None:
         """Call from the service's own loop: feeds the systemd watchdog (rate-limited)."""

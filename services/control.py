@@ -40,7 +40,7 @@ import numpy as np
 from stack import messages, safety
 from stack.clock import Rate, now_ns
 from stack.control import DVS, IKC, KVS, Measurements, Teleop, VS25D, VS25DTracking
-from stack.errors import InfeasibleWrench, NonFiniteInput
+from stack.errors import ConfigError, InfeasibleWrench, NonFiniteInput
 from stack.trajectory import Square
 from stack.vs25d import tag_setup
 
@@ -296,23 +296,26 @@ def run(ctx: ServiceContext) -> None:
     failure: list[BaseException] = []
     last_tick = [math.inf]
 
-    max_pose_age_ns = int(ctl.limits.max_age_s["pose"] * 1e9)
+    frame_ns = int(1e9 / cam_rate)
     tick_end_ns = [0]
 
     def on_pose(rec) -> None:
         """Event mode: the tick runs on the thread that delivered the pose (zenoh's receiving thread:
         no hand-over to the loop, one thread wake-up less per pose).
 
-        A pose exposed before the previous tick ended and stale by now waited behind a long tick (a
-        trajectory being checked at a start; zenoh delivers to this thread in order): it is skipped, counted as ``poses_skipped``, and the
-        fresher ones queued behind it tick; were none to come, the loop's own tick holds on the stale
-        pose after ``max_pose_age_ms``. Poses still fresh are never skipped."""
+        Newest wins, as a loop waiting for the latest pose would have it: a pose whose next frame was
+        already exposed before the previous tick ended waited behind that tick (zenoh delivers to this
+        thread in order); it is skipped, counted as ``poses_skipped``. A backlog after a long tick (a
+        trajectory checked at a start, a stalled thread) so gives one tick on the newest pose, not a
+        burst of ticks each allowed a period's goal step. Were no newer pose to come, the loop's own
+        tick holds on the stale pose after ``max_pose_age_ms``."""
         with tick_lock:
             if not looping.is_set() or failure or ctx.stop.is_set():
                 return
-            if rec.msg.stamp_ns < tick_end_ns[0] and now_ns() - rec.msg.stamp_ns > max_pose_age_ns:
+            if rec.msg.stamp_ns + frame_ns < tick_end_ns[0]:
                 ctx.count("poses_skipped")
                 return
+            ctx.realtime_here()            # the tick's thread gets the loop's priority
             try:
                 step(0.0)
             except Exception as exc:       # the loop re-raises it: the service fails as it would inline
@@ -347,7 +350,12 @@ def run(ctx: ServiceContext) -> None:
     watched = set()                    # services seen alive once: losing one of them holds
     rate_hz = r.config["control"]["rate_hz"]
     period = 1.0 / rate_hz
-    rate = Rate(period, spin_s=float(svc.get("spin_us", 0.0)) * 1e-6)
+    spin_s = float(svc.get("spin_us", 0.0)) * 1e-6
+    if spin_s >= 0.5 * period:
+        raise ConfigError(r.source, "services.control.spin_us",
+                          f"less than half the control period ({0.5e6 * period:.0f} us at {rate_hz:g} Hz), got "
+                          f"{spin_s * 1e6:g}")
+    rate = Rate(period, spin_s=spin_s)
     last_status = 0.0
     step_s = 0.0
     t_prev = time.monotonic()

@@ -295,12 +295,12 @@ def run(ctx) -> None:
                         if reading is not None:     # the write went out with the read
                             last_written = list(held)
                             if new_goal:
-                                written_stamp, written_ns = held_stamp, reading.stamp_ns
+                                written_stamp, written_ns = held_stamp, bus.last_write_ns
                 elif held != last_written:          # event-driven: a new goal between two reads
                     bus.write_ticks(held)
                     last_written = list(held)
                     if held_stamp != written_stamp:
-                        written_stamp, written_ns = held_stamp, now_ns()
+                        written_stamp, written_ns = held_stamp, bus.last_write_ns
                     ctx.count("goal_writes_between_reads")
             except MotorFault as exc:
                 reading, fault = exc.reading, exc

@@ -382,8 +382,8 @@ ROBOT_SCHEMA: dict = {
             "cpu_dma_latency_us": Field("int", "hold a PM QoS request (/dev/cpu_dma_latency) of this many us in "
                                         "every service: 0 keeps idle CPUs polling instead of halting; needs "
                                         "write access to the device", required=False, min=0, max=1_000_000),
-            "fifo_priority": Field("map[int]", "service -> SCHED_FIFO priority of its loop thread, where "
-                                   "permitted", required=False, default={}, min=1, max=98,
+            "fifo_priority": Field("map[int]", "service -> SCHED_FIFO priority of its loop thread (and of the "
+                                   "thread a frame or an event-mode tick runs on), where permitted", required=False, default={}, min=1, max=98,
                                    choices=("sim", "camera", "imu", "control", "winch", "teleop", "router")),
             "fifo_scope": Field("str", "loop: SCHED_FIFO for the service's loop thread only; process: for every "
                                 "thread of it, Zenoh's included (as systemd's CPUSchedulingPolicy)", required=False,
@@ -425,8 +425,8 @@ ROBOT_SCHEMA: dict = {
             "__optional__": True,
             "source": Field("str", "frame source: 'sim', 'v4l2:/dev/videoN' or 'opencv:N'"),
             "inline": Field("bool", "process each frame on the thread that delivers it (false: hand it to the "
-                            "service loop through a depth-1 mailbox, the newest frame wins)", required=False,
-                            default=True),
+                            "service loop through a depth-1 mailbox, the newest frame wins); default: true for "
+                            "the sim source only", required=False),
         },
         "control": {
             "__optional__": True,

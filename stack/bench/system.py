@@ -270,7 +270,10 @@ def run_stacks(cpu_window_s: float = 10.0, e2e_window_s: float = 5.0, log=print)
     """End-to-end latency (event mode vs polled control) and CPU/RSS of the stack (see module doc);
     where the CPU latency request is permitted, both stacks again with the deployment's real-time
     settings (:data:`REALTIME`)."""
+    import resource
+
     rt_ok = os.access("/dev/cpu_dma_latency", os.W_OK)
+    fifo_ok = os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] > 0
     with tempfile.TemporaryDirectory(prefix="cdpr-bench-") as tmp:
         tmp = Path(tmp)
         ev = _one_stack(private_config(tmp, True), cpu_window_s, e2e_window_s, log)
@@ -322,6 +325,7 @@ def run_stacks(cpu_window_s: float = 10.0, e2e_window_s: float = 5.0, log=print)
                            po_u[name][1], "MiB", "event-mode stack", ev_u.get(name, (None, None))[1], None))
     if rt_ok:
         rtext = ("[services.realtime] " + ", ".join(f"{k} = {_toml(v)}" for k, v in REALTIME.items())
+                 + ("" if fifo_ok else " (SCHED_FIFO not permitted here: only the CPU latency request applied)")
                  + f"; event mode: {len(ev_rt['bus'])} goals written, {state(ev_rt)}")
         rbase = "the same event-mode stack without the real-time settings (e2e.exposure_to_bus_*)"
         figs.append(figure("e2e.exposure_to_bus_median_rt", "exposure -> winch goal written on the bus, event "

@@ -160,6 +160,7 @@ def _waiting_port_handler(sdk, port_name: str):
         _fd = -1
         _tx = None               # instruction packets held back by hold_writes()
         tx_failed = False        # the last held-back write failed (its packets never left)
+        flushed_ns = None        # wall ns the last held-back write completed
 
         def hold_writes(self):
             """Keep the next instruction packets until the next ``readPort``: they then leave in one
@@ -179,6 +180,7 @@ def _waiting_port_handler(sdk, port_name: str):
             if tx:
                 try:
                     super().writePort(tx)
+                    self.flushed_ns = time.time_ns()
                 except (OSError, serial.SerialException):
                     self.tx_failed = True   # the read then times out; the caller learns of the write
 
@@ -314,6 +316,7 @@ class WinchBus:
         self.torque = False
         self._errors = {i: 0 for i in self.ids}
         self._goal_ticks: dict[int, int] = {}
+        self.last_write_ns: int | None = None     # wall ns the last Goal Position write left
         self.port_name = str(port)
         self._port = _waiting_port_handler(sdk, self.port_name)
         self._ph = sdk.PacketHandler(2.0)
@@ -553,6 +556,8 @@ class WinchBus:
             return self._writer.txPacket(), 0, None
         self._transact("sync write Goal_Position", None, once)
         self._goal_ticks.update(zip(self.ids, ticks))
+        if getattr(self._port, "_tx", None) is None:      # not held back by cycle_ticks: it has left
+            self.last_write_ns = time.time_ns()
 
     @property
     def goal_ticks(self) -> tuple[int, ...]:
@@ -604,8 +609,10 @@ class WinchBus:
             else:
                 self._errors[i] = 0
         self.counters.cycles += 1
+        # held back by cycle_ticks, the request left at the flush, after the stamp was taken
+        flushed = getattr(self._port, "flushed_ns", None)
         reading = WinchReading(
-            stamp_ns=stamp[0], l2=self.ticks_to_l2(pos),
+            stamp_ns=max(stamp[0], flushed or 0), l2=self.ticks_to_l2(pos),
             velocity_mps=self._signed(self.mps_per_unit, vel),
             current_A=self._signed(xm430.CURRENT_A_PER_UNIT, cur),
             ticks=tuple(pos), error_bits=tuple(self._errors[i] for i in self.ids))
@@ -643,15 +650,16 @@ class WinchBus:
     def cycle_ticks(self, ticks: Sequence[int]) -> WinchReading:
         """GroupSyncWrite of Goal Position ``ticks`` and GroupSyncRead, both packets in one write to the
         port (back-to-back on the bus: a sync write has no status packet); the reading's ``stamp_ns``
-        is when they were sent.
+        is when the read was (last) sent, `last_write_ns` when the goal left.
 
         Raises
         ------
         BusError
-            The write of the two packets failed, or the read after its retries (the goal then counts
-            as not written: `goal_ticks` keeps the previous one).
+            The write of the two packets failed (the goal then counts as not written: `goal_ticks`
+            keeps the previous one), or the read after its retries (the goal left: `goal_ticks` is
+            the new one).
         MotorFault
-            As `read`.
+            As `read`, the goal having left.
         """
         port = self._port
         hold = getattr(port, "hold_writes", None)
@@ -663,10 +671,13 @@ class WinchBus:
         try:
             self.write_ticks(ticks)
             reading = self.read()           # its first readPort sends both packets
-        except BusError as exc:
+        except (BusError, MotorFault) as exc:
             if port.tx_failed:              # nothing was sent: say so, not only that no reply came
+                if isinstance(exc, MotorFault):     # a BusError of the read counted itself
+                    self.counters.bus_errors += 1
                 raise BusError(f"{self.port_name}: bus: sync write Goal_Position + sync read: write "
                                f"failed ({exc})") from exc
+            self.last_write_ns = port.flushed_ns
             raise
         finally:
             unsent = port._tx is not None   # nothing left the buffer (write_ticks refused the goal)
@@ -677,6 +688,7 @@ class WinchBus:
         if port.tx_failed:
             self.counters.bus_errors += 1
             raise BusError(f"{self.port_name}: bus: sync write Goal_Position + sync read: write failed")
+        self.last_write_ns = port.flushed_ns
         return reading
 
     def hold(self) -> WinchReading:

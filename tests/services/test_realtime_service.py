@@ -113,3 +113,15 @@ def test_realtime_settings_in_a_service(tmp_path, scope):
     else:
         assert "rt_cpu_latency_us" not in counters and not holds
         assert "no CPU latency request" in text
+
+
+def test_a_spin_as_long_as_the_control_period_is_refused_naming_the_key(tmp_path):
+    """spin_us busy-waits before each deadline: half the period or more would spin a core for nothing."""
+    cfg = private_config(tmp_path, "pisaro2", tolerant=False,
+                         replace={r"^spin_us = .*$": "spin_us = 1500.0",
+                                  r"^rate_hz = 100\.0 .*$": "rate_hz = 500.0"})      # [control]: 2 ms period
+    proc = subprocess.run([sys.executable, "-m", "services.control", "--config", str(cfg), "--sim"], cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "services.control.spin_us" in proc.stderr and "less than half the control period" in proc.stderr
+    assert str(cfg) in proc.stderr

@@ -138,3 +138,40 @@ def test_cycle_sends_the_goal_and_the_read_in_one_write_and_a_failed_write_keeps
     finally:
         ser.write = real_write
         bus.close("torque_off")
+
+
+def test_cycle_with_a_failed_write_and_a_motor_alert_is_a_bus_error_and_the_goal_not_written(emulator):
+    """The held-back write fails, the read's retry goes out alone and finds a motor in alert: that is
+    reported as the failed write (BusError), never as a MotorFault whose goal would count as sent."""
+    import serial
+
+    from stack.devices.dynamixel import MotorFault, WinchBus
+    from stack.errors import BusError
+
+    emulator.command("reset")
+    bus = WinchBus(emulator.path, 1_000_000, IDS, radius_m=0.03, zero_l2_m=ZERO, direction=(1.0, 1.0, 1.0),
+                   retries=1)
+    ser = bus._port.ser
+    real_write, fail_next = ser.write, [False]
+
+    def write_once_failing(data):
+        if fail_next[0]:
+            fail_next[0] = False
+            raise serial.SerialException("write failed (test)")
+        return real_write(data)
+
+    ser.write = write_once_failing
+    try:
+        bus.cycle_ticks([10, 20, 30])
+        written = bus.last_write_ns
+        emulator.command("hardware_error", id=2, bits=0x20)
+        fail_next[0] = True
+        with pytest.raises(BusError, match="write failed") as info:
+            bus.cycle_ticks([900, 900, 900])
+        assert isinstance(info.value.__cause__, MotorFault)        # the retried read saw the alert
+        assert bus.goal_ticks == (10, 20, 30) and bus.last_write_ns == written
+        assert [emulator.command("read", id=i, name="Goal_Position") for i in IDS] == [10, 20, 30]
+    finally:
+        ser.write = real_write
+        emulator.command("reset")
+        bus.close("torque_off")
