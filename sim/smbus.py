@@ -379,13 +379,21 @@ class SMBusServer:
             thread.start()
 
     def _serve(self, conn: socket.socket) -> None:
+        buf = bytearray()
         try:
             while True:
+                # one recv takes a whole request (usually): a 2-byte length, then the body
                 try:
-                    (length,) = _U16.unpack(_recv_exact(conn, 2))
-                    body = _recv_exact(conn, length)
+                    while len(buf) < 2 or len(buf) < 2 + _U16.unpack_from(buf)[0]:
+                        chunk = conn.recv(4096)
+                        if not chunk:
+                            return
+                        buf += chunk
                 except OSError:
                     return
+                (length,) = _U16.unpack_from(buf)
+                body = bytes(buf[2:2 + length])
+                del buf[:2 + length]
                 conn.sendall(self._handle(body))
         except OSError:
             return

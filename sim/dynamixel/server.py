@@ -285,6 +285,12 @@ class PtyBusServer:
     wire_time : bool
         Model the wire time of instruction and status bytes (10 bits each at the bus baud)
         before writing each reply. Return Delay Time is always applied.
+    burst : bool
+        Hand the status packets of one instruction (a sync or bulk read: one per motor) over in one
+        write, at the time the last one is complete on the wire, as a USB-RS485 adapter delivers what
+        arrived within its latency timer: the read completes when it would packet by packet, and the
+        emulator sleeps (and spins) once per instruction instead of once per packet. False: each
+        packet is written when it is complete (replies come one by one).
     packet_timeout_s : float
         Inter-byte silence after which a partial instruction packet is abandoned.
     clock : callable
@@ -302,8 +308,9 @@ class PtyBusServer:
 
     def __init__(self, bus: DynamixelBus, *, link: str | Path | None = None,
                  wire_time: bool = True, packet_timeout_s: float = 0.05,
-                 clock: Callable[[], float] = time.perf_counter):
+                 clock: Callable[[], float] = time.perf_counter, burst: bool = True):
         self.bus = bus
+        self.burst = bool(burst)
         self.clock = clock
         self.link = Path(link) if link else None
         self.wire_time = bool(wire_time)
@@ -399,10 +406,11 @@ class PtyBusServer:
         cursor = start + (pkt.wire_length * self._byte_s if self.wire_time else 0.0)
         with self.lock:
             replies = self.bus.process(pkt, self.clock() + (cursor - seen))
-        if len(replies) > 1 and not self.wire_time and not any(delay for delay, _ in replies):
-            # back-to-back status packets with no wire time: one write, as a USB-RS485 adapter hands them
-            # over in one transfer (the reader wakes once, not once per motor)
-            replies = [(0.0, b"".join(data for _, data in replies))]
+        if len(replies) > 1 and self.burst:
+            # one write when the last status packet is complete (see ``burst``): the same total delay
+            total = sum(delay + (len(data) * self._byte_s if self.wire_time else 0.0) for delay, data in replies)
+            data = b"".join(data for _, data in replies)
+            replies = [(total - (len(data) * self._byte_s if self.wire_time else 0.0), data)]
         for delay, data in replies:
             cursor += delay + (len(data) * self._byte_s if self.wire_time else 0.0)
             _sleep_until(cursor)
@@ -500,6 +508,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--return-delay-time", type=int, default=None,
                     help="initial Return Delay Time register, 2 us units (factory 250)")
     ap.add_argument("--no-wire-time", action="store_true", help="reply without wire delays")
+    ap.add_argument("--reply-packets", action="store_true",
+                    help="write each status packet when it is complete (default: a read's replies in one write)")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--control", action="store_true",
                     help="read JSON commands from stdin, one per line; exit at EOF")
@@ -516,7 +526,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    server = PtyBusServer(bus, link=args.link, wire_time=not args.no_wire_time)
+    server = PtyBusServer(bus, link=args.link, wire_time=not args.no_wire_time, burst=not args.reply_packets)
 
     def _terminate(signum, frame):
         raise SystemExit(0)
@@ -555,8 +565,8 @@ class BusServerProcess:
         Device IDs.
     baud_rate : int
         Bus speed, bit/s.
-    link, return_delay_time, wire_time, seed
-        As the command-line options.
+    link, return_delay_time, wire_time, seed, burst
+        As the command-line options (``burst=False``: ``--reply-packets``).
     startup_timeout_s : float
         How long to wait for the pty path.
 
@@ -570,7 +580,7 @@ class BusServerProcess:
     def __init__(self, ids: Sequence[int], baud_rate: int = 1_000_000, *,
                  link: str | None = None, return_delay_time: int | None = None,
                  wire_time: bool = True, seed: int | None = None,
-                 startup_timeout_s: float = 20.0):
+                 startup_timeout_s: float = 20.0, burst: bool = True):
         self.args = ["--ids", *map(str, ids), "--baud", str(baud_rate), "--control"]
         if link:
             self.args += ["--link", str(link)]
@@ -578,6 +588,8 @@ class BusServerProcess:
             self.args += ["--return-delay-time", str(return_delay_time)]
         if not wire_time:
             self.args.append("--no-wire-time")
+        if not burst:
+            self.args.append("--reply-packets")
         if seed is not None:
             self.args += ["--seed", str(seed)]
         self.startup_timeout_s = float(startup_timeout_s)

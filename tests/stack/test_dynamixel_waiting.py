@@ -69,7 +69,8 @@ def test_bytes_beyond_a_read_stay_buffered_until_cleared(pty_port):
 def emulator():
     from sim.dynamixel.server import BusServerProcess
 
-    with BusServerProcess(IDS, 1_000_000, seed=5) as srv:       # wire time on: replies come one by one
+    # wire time on, replies one by one: a retry can go out while other motors still answer the failed read
+    with BusServerProcess(IDS, 1_000_000, seed=5, burst=False) as srv:
         yield srv
 
 
