@@ -212,6 +212,7 @@ class BiasStepDetector:
         self.since: float | None = None
         self.suspected = False
         self.events = 0
+        self.warm_until: float | None = None   # without a known mean: the reference follows until then
 
     def reanchor(self) -> None:
         """Take the present fast mean as the reference and clear the flag (the input's meaning changed)."""
@@ -227,17 +228,29 @@ class BiasStepDetector:
         self.t_prev = None
         self.since = None
         self.suspected = False
+        self.warm_until = None
 
     def update(self, t: float, fx: float, fy: float, wz: float) -> bool:
-        """One sample (time s, in-plane specific force m/s^2, bias-corrected rate rad/s) -> suspected."""
+        """One sample (time s, in-plane specific force m/s^2, bias-corrected rate rad/s) -> suspected.
+
+        Started without a known mean (``reset()``), the first sample is only a seed: on a swaying
+        platform it may sit a swing's acceleration away from the mean. The reference then follows the
+        fast mean for three of its time constants, until that has settled, before steps are judged
+        (a seed taken as the reference would be a 'step' that, frozen while suspected, never clears)."""
         if self.fast is None:
             self.fast, self.ref, self.t_prev = [fx, fy], [fx, fy], t
+            self.warm_until = t + 3.0 * self.tau_fast
             return False
         dt = 0.0 if self.t_prev is None else min(max(t - self.t_prev, 0.0), 0.1)
         self.t_prev = t
         a = dt / (self.tau_fast + dt)
         self.fast[0] += a * (fx - self.fast[0])
         self.fast[1] += a * (fy - self.fast[1])
+        if self.warm_until is not None:
+            if t < self.warm_until:
+                self.ref = list(self.fast)
+                return False
+            self.warm_until = None
         if abs(wz) >= self.quiet:
             self.ref = list(self.fast)
             self.since = None

@@ -230,6 +230,33 @@ def test_bias_step_detector_in_the_world_frame_ignores_sway():
     assert not world.suspected and not world.update(8.0, wx, wzz, 0.0)
 
 
+def test_bias_step_detector_started_on_a_swing_peak_does_not_latch_a_false_step():
+    """A restarted IMU service that reuses its calibration starts the detector without a known mean
+    (reset()), while the platform still swings: its first sample sits a swing's acceleration off the
+    mean. That seed must not become the reference (the fast mean moves 0.8 m/s^2 away from it, and a
+    reference frozen while a step is suspected would hold the robot for good); a real step after the
+    warm-up is still flagged."""
+    import math
+
+    from services.imu import BiasStepDetector
+
+    dt, w = 2e-3, 2 * math.pi * 0.8                      # the IMU at 500 Hz; a 0.8 Hz swing
+    amp = 0.03 * w ** 2                                  # 3 cm of swing: 0.76 m/s^2 at its peaks
+    det = BiasStepDetector(gyro_quiet_rps=math.inf)
+    det.reset()
+    flags = []
+    t_step = 10.0
+    for i in range(int(14.0 / dt)):
+        t = i * dt
+        ax = amp * math.cos(w * t)                        # starts on a peak
+        if t >= t_step:
+            ax += 0.5
+        if det.update(t, ax, 0.0, 0.0):
+            flags.append(t)
+    assert flags and min(flags) >= t_step + det.hold, flags[:3]       # no false step before t_step
+    assert det.events == 1
+
+
 def test_imu_i2c_errors_sporadic_go_on_persistent_hold(tmp_path):
     """Sporadic I2C errors: each published velocity still comes from a real sample (a skipped read only
     lengthens one integration step), so the estimate stays valid: flagged ``bus_error``, the control goes
