@@ -6,8 +6,9 @@ ticks on each new pose) and ``[services.winch] event_driven = true`` (each goal 
 then as shipped (control on its 100 Hz Rate, the winch service on its 200 Hz Rate), which is what
 ``cdpr up --config configs/pisaro2.toml --sim`` runs. In each:
 
-1. after start-up, with control holding, CPU of each service process (and its child processes) over a
-   window, from ``utime + stime`` of ``/proc/<pid>/stat``, and its RSS (``VmRSS`` of ``/proc/<pid>/status``);
+1. after start-up (a pose and a goal seen, then 2 s), with control holding and no subscriber of the bench
+   declared, CPU of each service process (and its child processes) over a window, from ``utime + stime``
+   of ``/proc/<pid>/stat``, and its RSS (``VmRSS`` of ``/proc/<pid>/status``);
 2. control armed and running DVS on a small square; the bench subscribes to poses and winch goals and
    matches each goal to the newest pose published before the goal's tick started (the goal message does
    not carry the frame it was computed from). Measured, per matched goal: exposure (Pose.stamp_ns, the
@@ -214,6 +215,17 @@ def _one_stack(cfg: Path, cpu_window_s: float, e2e_window_s: float, log) -> dict
     try:
         st.start(wait_alive_s=90.0)
         with transport.open_session(zenoh_config_for(r, "monitor")) as s:
+            # the stack runs before anything is measured: a pose and a goal seen, then no subscriber of the
+            # bench while the CPU is measured (each would make a publisher send to one more process)
+            probe = [transport.Latest(s, messages.pose(r.name), messages.POSE, dims=dims),
+                     transport.Latest(s, messages.winch_goal(r.name), messages.WINCH_GOAL, dims=dims)]
+            seen = all(p.wait_new(timeout_s=60.0) is not None for p in probe)
+            for p in probe:
+                p.close()
+            if not seen:
+                raise RuntimeError("no pose or winch goal from the stack")
+            time.sleep(2.0)                                  # settle after start-up
+            usage = _cpu_rss(st.procs, cpu_window_s)
             poses, goals, wrote = _Recorder(), _Recorder(), _Recorder()
             sp = transport.Latest(s, messages.pose(r.name), messages.POSE, dims=dims, on_message=poses.pose)
             sg = transport.Latest(s, messages.winch_goal(r.name), messages.WINCH_GOAL, dims=dims,
@@ -221,10 +233,8 @@ def _one_stack(cfg: Path, cpu_window_s: float, e2e_window_s: float, log) -> dict
             sw = transport.Latest(s, messages.winch_state(r.name), messages.WINCH_STATE, dims=dims,
                                   on_message=wrote.written)
             status = transport.Latest(s, messages.control_status(r.name), messages.CONTROL_STATUS, dims=dims)
-            if sp.wait_new(timeout_s=60.0) is None or sg.wait_new(timeout_s=60.0) is None:
-                raise RuntimeError("no pose or winch goal from the stack")
-            time.sleep(2.0)                                  # settle after start-up
-            usage = _cpu_rss(st.procs, cpu_window_s)
+            if sp.wait_new(timeout_s=30.0) is None:
+                raise RuntimeError("no pose after the CPU window")
             cmd = transport.Publisher(s, messages.mode_cmd(r.name), messages.MODE_COMMAND)
             cmd.wait_matched(10.0)
             running = False
