@@ -195,8 +195,8 @@ class ServiceContext:
         the callback threads of the subscribers declared before inherit it; work done on a thread the
         service did not start gets it with :meth:`realtime_here`.
         """
+        self.realtime_here()
         if self.realtime is not None:
-            apply_realtime(self.name, self.robot, "loop", self.realtime)
             self.counters.update(self.realtime.counters())
             if self.realtime.notes:
                 self.log.info("real-time: %s", ", ".join(self.realtime.notes))
@@ -267,8 +267,7 @@ class _Realtime:
             self.request.close()
 
 
-def apply_realtime(name: str, robot, stage: str, got: _Realtime | None = None,
-                   device: str | None = None) -> _Realtime:
+def apply_realtime(name: str, robot, stage: str, got: _Realtime | None = None) -> _Realtime:
     """Apply ``[services.realtime]`` for service ``name``; never raises for a refused privilege.
 
     ``stage="process"`` (before the Zenoh session opens, so its threads inherit): timer slack and the
@@ -277,7 +276,7 @@ def apply_realtime(name: str, robot, stage: str, got: _Realtime | None = None,
     ``stage="loop"`` (in the thread that runs the service's loop, after the session is open):
     SCHED_FIFO with ``fifo_scope = "loop"`` (the default: that thread only). A refusal
     is logged as a warning and the service runs on unprivileged: it is a latency setting, not a safety
-    one. ``device`` replaces ``/dev/cpu_dma_latency`` (tests).
+    one.
     """
     rt = (robot.config.get("services") or {}).get("realtime") or {}
     got = got if got is not None else _Realtime()
@@ -296,7 +295,7 @@ def apply_realtime(name: str, robot, stage: str, got: _Realtime | None = None,
             got.notes.append(f"timer slack {slack} ns")
         us = rt.get("cpu_dma_latency_us")
         if us is not None:
-            got.request = CpuLatencyRequest(int(us), **({"path": device} if device else {}))
+            got.request = CpuLatencyRequest(int(us))
             if got.request.granted:
                 got.notes.append(got.request.detail)
             else:

@@ -365,7 +365,6 @@ def run(ctx: ServiceContext) -> None:
         """One tick: inputs, liveliness, commands, the law and its supervisor, the goal, the status."""
         nonlocal t_prev, last_status, step_s, last_event, watched
         t_start = time.monotonic()
-        last_tick[0] = t_start
         dt = t_start - t_prev
         t_prev = t_start
         now_w = now_ns()

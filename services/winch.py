@@ -282,26 +282,20 @@ def run(ctx) -> None:
                     ctx.count("torque_on" if torque else "torque_off")
                     log.warning("torque %s on request", "on" if torque else "off")
                 read_due = not event_driven or t_cycle - last_read >= 0.95 * period
-                if read_due:
-                    # the goal and the read leave in one write (WinchBus.cycle_ticks): one USB transfer
-                    last_read = t_cycle
-                    new_goal = held_stamp != written_stamp
-                    try:
+                sent_before = bus.last_write_ns
+                try:
+                    if read_due:
+                        # the goal and the read leave in one write (WinchBus.cycle_ticks): one USB transfer
+                        last_read = t_cycle
                         reading = bus.cycle_ticks(held)
-                    except MotorFault as exc:
-                        reading = exc.reading
-                        raise
-                    finally:
-                        if reading is not None:     # the write went out with the read
-                            last_written = list(held)
-                            if new_goal:
-                                written_stamp, written_ns = held_stamp, bus.last_write_ns
-                elif held != last_written:          # event-driven: a new goal between two reads
-                    bus.write_ticks(held)
-                    last_written = list(held)
-                    if held_stamp != written_stamp:
-                        written_stamp, written_ns = held_stamp, bus.last_write_ns
-                    ctx.count("goal_writes_between_reads")
+                    elif held != last_written:      # event-driven: a new goal between two reads
+                        bus.write_ticks(held)
+                        ctx.count("goal_writes_between_reads")
+                finally:
+                    if bus.last_write_ns != sent_before:    # the goal left (even if the read after it failed)
+                        last_written = list(held)
+                        if held_stamp != written_stamp:
+                            written_stamp, written_ns = held_stamp, bus.last_write_ns
             except MotorFault as exc:
                 reading, fault = exc.reading, exc
             except BusError as exc:

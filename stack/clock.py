@@ -153,14 +153,12 @@ class CpuLatencyRequest:
         self._fd: int | None = None
         try:
             fd = os.open(path, os.O_WRONLY)
+            try:
+                os.write(fd, struct.pack("i", us))
+            except OSError:
+                os.close(fd)
+                raise
         except OSError as exc:
-            self.granted = False
-            self.detail = f"{path}: {exc.strerror or exc}"
-            return
-        try:
-            os.write(fd, struct.pack("i", us))
-        except OSError as exc:
-            os.close(fd)
             self.granted = False
             self.detail = f"{path}: {exc.strerror or exc}"
             return

@@ -556,7 +556,7 @@ class WinchBus:
             return self._writer.txPacket(), 0, None
         self._transact("sync write Goal_Position", None, once)
         self._goal_ticks.update(zip(self.ids, ticks))
-        if getattr(self._port, "_tx", None) is None:      # not held back by cycle_ticks: it has left
+        if self._port._tx is None:                        # not held back by cycle_ticks: it has left
             self.last_write_ns = time.time_ns()
 
     @property
@@ -610,7 +610,7 @@ class WinchBus:
                 self._errors[i] = 0
         self.counters.cycles += 1
         # held back by cycle_ticks, the request left at the flush, after the stamp was taken
-        flushed = getattr(self._port, "flushed_ns", None)
+        flushed = self._port.flushed_ns
         reading = WinchReading(
             stamp_ns=max(stamp[0], flushed or 0), l2=self.ticks_to_l2(pos),
             velocity_mps=self._signed(self.mps_per_unit, vel),
@@ -662,33 +662,28 @@ class WinchBus:
             As `read`, the goal having left.
         """
         port = self._port
-        hold = getattr(port, "hold_writes", None)
-        if hold is None:                           # a plain SDK port: two writes
-            self.write_ticks(ticks)
-            return self.read()
         previous = dict(self._goal_ticks)
-        hold()
+        port.hold_writes()
+        error: BusError | MotorFault | None = None
         try:
             self.write_ticks(ticks)
             reading = self.read()           # its first readPort sends both packets
         except (BusError, MotorFault) as exc:
-            if port.tx_failed:              # nothing was sent: say so, not only that no reply came
-                if isinstance(exc, MotorFault):     # a BusError of the read counted itself
-                    self.counters.bus_errors += 1
-                raise BusError(f"{self.port_name}: bus: sync write Goal_Position + sync read: write "
-                               f"failed ({exc})") from exc
-            self.last_write_ns = port.flushed_ns
-            raise
+            error = exc
         finally:
             unsent = port._tx is not None   # nothing left the buffer (write_ticks refused the goal)
             port._tx = None
             if unsent or port.tx_failed:
                 self._goal_ticks.clear()
                 self._goal_ticks.update(previous)
-        if port.tx_failed:
-            self.counters.bus_errors += 1
-            raise BusError(f"{self.port_name}: bus: sync write Goal_Position + sync read: write failed")
+        if port.tx_failed:                  # nothing was sent: say so, not only that no reply came
+            if not isinstance(error, BusError):     # a BusError of the read counted itself
+                self.counters.bus_errors += 1
+            raise BusError(f"{self.port_name}: bus: sync write Goal_Position + sync read: write failed"
+                           + (f" ({error})" if error is not None else "")) from error
         self.last_write_ns = port.flushed_ns
+        if error is not None:
+            raise error
         return reading
 
     def hold(self) -> WinchReading:
