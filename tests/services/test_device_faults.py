@@ -164,10 +164,14 @@ class DeviceRig(Rig):
 
     def motor_goal_motion(self, t0_ns: int, t1_ns: int, motors) -> float:
         """Largest change (m) of the Goal Position the emulated ``motors`` (indices) hold, from their goal
-        at ``t0_ns`` to any goal up to ``t1_ns``."""
+        as first read at or after ``t0_ns`` to any goal read up to ``t1_ns``.
+
+        A row is stamped when the sampler read the table: on a loaded machine the last row before ``t0_ns``
+        may be tens of ms older than ``t0_ns`` (the goals applied in between are not a motion after it)."""
         rows = self.motors.log.snapshot()
-        ref = [r for r in rows if r[0] <= t0_ns][-1][1]
-        later = [r[1] for r in rows if t0_ns < r[0] <= t1_ns] or [ref]
+        later = [r[1] for r in rows if t0_ns <= r[0] <= t1_ns]
+        ref = later[0] if later else [r for r in rows if r[0] < t0_ns][-1][1]
+        later = later or [ref]
         k = list(motors)
         return max(float(np.abs(self.ticks_to_l2(g)[k] - self.ticks_to_l2(ref)[k]).max()) for g in later)
 
@@ -535,11 +539,12 @@ def test_motor_overload_holds_names_the_motor_and_rearm_resumes(tmp_path):
         g_before = [x for x in rows if x[0] <= t_rel][-1][1]
         g_after = rows[-1][1]
         reboot_step = float(abs(r.ticks_to_l2(g_after)[k] - r.ticks_to_l2(g_before)[k]))
-        others_total = r.motor_goal_motion(t_fault, ok[0] + 300_000_000, others)
+        # from the detection on (DVS goals before it were applied, the start of a square moves them)
+        others_total = r.motor_goal_motion(ws[0] + 50_000_000, ok[0] + 300_000_000, others)
         st = r.status.wait(lambda it: it and it[-1][0] > ok[0] + 200_000_000 and it[-1], 5.0)
         print(f"motor {FAULT_MOTOR_ID} reboot: cleared {_ms(ok[1] - t_rel):.1f} ms after the release (reboots "
               f"{c2.get('reboots')}); its goal re-based by {1e3 * reboot_step:.2f} mm to where it is; the other "
-              f"motors' goals moved {1e3 * others_total:.3f} mm from the fault to after the reboot; control "
+              f"motors' goals moved {1e3 * others_total:.3f} mm from the detection to after the reboot; control "
               f"{st[1]!r} armed {st[2]}")
         assert st[1] == "hold" and not st[2], st
         assert others_total < MAX_GOAL_MOVE_M
