@@ -340,6 +340,9 @@ def service_main(name: str, run: Callable[[ServiceContext], None], argv=None,
         stop.set()
 
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    if os.environ.get("RUST_LOG"):
+        import zenoh
+        zenoh.try_init_log_from_env()          # zenoh's own log (e.g. RUST_LOG=zenoh=debug) on stderr
     try:
         with transport.open_session(zcfg) as session:
             ctx = ServiceContext(name, robot, session, args)

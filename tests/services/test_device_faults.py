@@ -290,13 +290,20 @@ def test_imu_i2c_errors_sporadic_go_on_persistent_hold(tmp_path):
               f"{1e3 * e_during:.1f} mm/s during the errors, {1e3 * e_before:.1f} mm/s before; control "
               + (f"held: {holds[0][3]!r}" if holds else f"ran on ({st[1]!r})"))
         assert errors > 50 and flagged > 0.05 * len(msgs) and stale == 0
-        # a skipped read lengthens one integration step: the estimate does not jump across it
-        v = [(f, x) for _, st, f, x in r.vel.snapshot() if t_on + 200_000_000 <= st < t_end]
-        steps = [(bool(f & FLAGS["bus_error"]), float(np.abs(b[:2] - a[:2]).max())) for (_, a), (f, b) in zip(v, v[1:])]
-        jump_skip = max(d for skip, d in steps if skip)
-        jump_normal = max(d for skip, d in steps if not skip)
-        print(f"IMU {SPORADIC_I2C_RATE:.0%} I2C errors: largest velocity change across a skipped read "
-              f"{1e3 * jump_skip:.2f} mm/s, between consecutive reads {1e3 * jump_normal:.2f} mm/s")
+        # a skipped read lengthens one integration step: the estimate does not jump across it. Judged on the
+        # estimate's error against the truth: the platform's own velocity change over a longer step (a read
+        # skipped during a stall of this loaded machine spans tens of ms of DVS motion) is no jump
+        truth = r.xdot.snapshot()
+        ts = np.array([st for st, _ in truth], float)
+        V = np.array([x for _, x in truth])
+        v = [(st, f, x[:2] - np.array([np.interp(st, ts, V[:, 0]), np.interp(st, ts, V[:, 1])]))
+             for _, st, f, x in r.vel.snapshot() if t_on + 200_000_000 <= st < t_end]
+        steps = [(bool(f & FLAGS["bus_error"]), float(np.abs(eb - ea).max()), (sb - sa) * 1e-6)
+                 for (sa, _, ea), (sb, f, eb) in zip(v, v[1:])]
+        jump_skip, dt_skip = max((d, dt) for skip, d, dt in steps if skip)
+        jump_normal = max(d for skip, d, _ in steps if not skip)
+        print(f"IMU {SPORADIC_I2C_RATE:.0%} I2C errors: largest change of the velocity error across a skipped read "
+              f"{1e3 * jump_skip:.2f} mm/s (over {dt_skip:.1f} ms), between consecutive reads {1e3 * jump_normal:.2f} mm/s")
         assert jump_skip <= 3.0 * jump_normal + 1e-3, "the estimate jumps across skipped reads"
         # the flagged velocities do not stop the control (a late frame on this loaded machine might)
         assert not [x for x in holds if "velocity" in x[3]], "the control held on sporadic, flagged I2C errors"

@@ -231,6 +231,12 @@ def test_dead_link_past_the_lease_loses_the_camera_then_reconnects(two_hosts):
     try:
         hold = probe.wait("goal", t_cut, 10.0, mode="hold")
         lost = probe.wait("status", t_cut, 5.0 * lease * 1e-3, hold_cause="service lost: camera")
+        # the link stays dead one more lease, so that both ends have closed their sessions: a link back
+        # between the two expiries (the other end's lease runs up to one keep-alive later) leaves zenoh
+        # (1.10) a half-open session, one end's state kept, which was seen to stay deaf for tens of seconds
+        # (the README's network section)
+        if lost is not None:
+            time.sleep(lease * 1e-3)
     finally:
         t_up = time.time_ns()
         hosts.set_link(True)
