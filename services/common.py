@@ -30,7 +30,6 @@ import argparse
 import gc
 import logging
 import os
-import signal
 import socket
 import sys
 import threading
@@ -39,7 +38,7 @@ from pathlib import Path
 from typing import Callable
 
 from stack import messages, transport
-from stack.clock import CpuLatencyRequest, set_timer_slack, try_realtime
+from stack.clock import CpuLatencyRequest, SignalStop, set_timer_slack, try_realtime
 from stack.errors import ConfigError
 
 __all__ = ["ServiceContext", "service_main", "zenoh_config_for", "apply_realtime", "SERVICES"]
@@ -313,6 +312,10 @@ def base_parser(name: str) -> argparse.ArgumentParser:
     return p
 
 
+SLOW_EXIT_S = 1.0
+"""A service taking longer than this from SIGTERM to its session closed logs where the time went."""
+
+
 def service_main(name: str, run: Callable[[ServiceContext], None], argv=None,
                  add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
                  session_config: Callable | None = None) -> int:
@@ -336,10 +339,9 @@ def service_main(name: str, run: Callable[[ServiceContext], None], argv=None,
     stop = threading.Event()
     rt = apply_realtime(name, robot, "process")
 
-    def _on_signal(signum, frame):
-        stop.set()
-
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    signals = SignalStop(stop)
+    signals.__enter__()
+    t_close = t_session = None
     if os.environ.get("RUST_LOG"):
         import zenoh
         zenoh.try_init_log_from_env()          # zenoh's own log (e.g. RUST_LOG=zenoh=debug) on stderr
@@ -367,8 +369,13 @@ def service_main(name: str, run: Callable[[ServiceContext], None], argv=None,
                 t_close = time.monotonic()
                 ctx.close()
                 token.undeclare()
-                log.debug("%s: context closed in %.2f s", name, time.monotonic() - t_close)
+                t_session = time.monotonic()
     finally:
         rt.close()
-        for s, h in old.items():
-            signal.signal(s, h)
+        signals.__exit__(None, None, None)
+        t_sig = signals.signalled_at
+        if t_sig is not None and t_session is not None and time.monotonic() - t_sig > SLOW_EXIT_S:
+            # the launcher's budget is a few seconds: say where a slow exit spent it
+            t_end = time.monotonic()
+            log.warning("%s: exit took %.2f s after the signal: loop %.2f s, context %.2f s, session %.2f s",
+                        name, t_end - t_sig, max(0.0, t_close - t_sig), t_session - t_close, t_end - t_session)

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from stack import transport
+from stack.clock import SignalStop
 
 from .common import zenoh_config_for
 from .entry import command_main
@@ -201,8 +202,8 @@ def run_cli(args) -> int:
     services = args.services.split(",") if args.services else None
     if args.teleop:
         services = (services or list(ORDER_SIM if args.sim else ORDER_HW)) + ["teleop"]
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    signals = SignalStop()
+    stop = signals.__enter__()
     st = Stack(args.config, sim=args.sim, services=services)
     try:
         st.start()
@@ -221,8 +222,7 @@ def run_cli(args) -> int:
     finally:
         codes = st.stop()
         print(f"[up] stopped: {codes}", flush=True)
-        for s, h in old.items():
-            signal.signal(s, h)
+        signals.__exit__(None, None, None)
 
 
 def main(argv=None) -> int:

@@ -44,7 +44,6 @@ import base64
 import json
 import math
 import queue
-import signal
 import sys
 import threading
 import time
@@ -56,6 +55,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from stack import messages
+from stack.clock import SignalStop
 from stack.errors import ConfigError, MessageError
 
 __all__ = ["FLUSH_S", "schema_for_key", "resolve_key", "to_jsonable", "json_schema", "read_mcap",
@@ -207,26 +207,6 @@ def _field(data: Any, path: str) -> Any:
 # --------------------------------------------------------------------------------------------------
 # Session and sample intake
 # --------------------------------------------------------------------------------------------------
-
-
-class _Stop:
-    """SIGINT/SIGTERM -> a threading.Event, previous handlers restored on exit."""
-
-    def __init__(self):
-        self.event = threading.Event()
-        self._old = {}
-
-    def __enter__(self) -> threading.Event:
-        for s in (signal.SIGINT, signal.SIGTERM):
-            try:
-                self._old[s] = signal.signal(s, lambda *_: self.event.set())
-            except ValueError:  # not the main thread
-                pass
-        return self.event
-
-    def __exit__(self, *exc):
-        for s, h in self._old.items():
-            signal.signal(s, h)
 
 
 def _robot_and_config(args):
@@ -920,7 +900,7 @@ def run_cli(args) -> int:
     except ConfigError as e:
         print(f"cdpr monitor: configuration error: {e}", file=sys.stderr)
         return 2
-    with _Stop() as stop:
+    with SignalStop() as stop:
         try:
             with transport.open_session(zcfg) as session:
                 _wait_connected(session, args.wait)

@@ -13,7 +13,7 @@ import os
 import time
 from dataclasses import dataclass
 
-__all__ = ["now_ns", "Rate", "try_realtime", "set_timer_slack", "CpuLatencyRequest"]
+__all__ = ["now_ns", "Rate", "try_realtime", "set_timer_slack", "CpuLatencyRequest", "SignalStop"]
 
 PR_SET_TIMERSLACK = 29
 """prctl(2) option: the calling thread's timer slack in ns (inherited by threads it creates)."""
@@ -179,3 +179,85 @@ class CpuLatencyRequest:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class SignalStop:
+    """SIGINT and SIGTERM set a ``threading.Event``, from a helper thread; previous handlers restored on exit.
+
+    The handler itself only writes a byte to a pipe. Setting the event in the handler would take the
+    event's (non-reentrant) lock on the main thread, which may be holding it at that instant inside
+    ``Event.wait`` or ``Event.clear``: a deadlock that leaves a stopping service hung until it is killed.
+
+    Use::
+
+        with SignalStop() as stop:          # in the main thread
+            while not stop.wait(0.2):
+                ...
+    """
+
+    SIGNALS = ("SIGINT", "SIGTERM")
+
+    def __init__(self, event=None):
+        import threading
+
+        self.event = event if event is not None else threading.Event()
+        self._old: dict = {}
+        self._r = self._w = -1
+        self._thread = None
+        self.signalled_at: float | None = None
+        """``time.monotonic()`` when the first signal was relayed, or None."""
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._w, False)
+        self._thread = threading.Thread(target=self._relay, name="signal-stop", daemon=True)
+        self._thread.start()
+        for name in self.SIGNALS:
+            s = getattr(signal, name)
+            try:
+                self._old[s] = signal.signal(s, self._on_signal)
+            except ValueError:        # not the main thread: no handler, the event is set by other means
+                pass
+        return self.event
+
+    def _on_signal(self, signum, frame):
+        try:
+            os.write(self._w, b"s")
+        except OSError:               # a full pipe: a stop is already on its way
+            pass
+
+    def _relay(self):
+        while True:
+            try:
+                data = os.read(self._r, 64)
+            except OSError:
+                return
+            if b"s" in data:
+                if self.signalled_at is None:
+                    self.signalled_at = time.monotonic()
+                self.event.set()
+            if not data or b"q" in data:
+                return
+
+    def __exit__(self, *exc):
+        import signal
+
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old.clear()
+        try:
+            os.set_blocking(self._w, True)
+            os.write(self._w, b"q")
+        except OSError:
+            pass
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        for fd in (self._r, self._w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._r = self._w = -1

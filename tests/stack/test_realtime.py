@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import ctypes
+import os
+import signal
 import struct
 import threading
 
 import pytest
 
-from stack.clock import CpuLatencyRequest, set_timer_slack
+from stack.clock import CpuLatencyRequest, SignalStop, set_timer_slack
 from stack.config import validate, ROBOT_SCHEMA
 from stack.errors import ConfigError
 
@@ -74,3 +76,33 @@ def test_realtime_table_validates_priorities_and_names_the_key():
         _check({"fifo_priority": {"control": 6.5}})
     with pytest.raises(ConfigError, match=r"services.realtime.cpu_dma_latency_us"):
         _check({"cpu_dma_latency_us": -1})
+
+
+# ------------------------------------------------------------------ SIGINT / SIGTERM -> stop event
+class _RecordingEvent(threading.Event):
+    def __init__(self):
+        super().__init__()
+        self.setters: list[str] = []
+
+    def set(self):
+        self.setters.append(threading.current_thread().name)
+        super().set()
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
+def test_signal_stop_sets_the_event_off_the_main_thread_and_restores_the_handler(signame):
+    """The handler only writes to a pipe: the event (whose lock the main thread may hold inside wait()
+    when the signal lands) is set by the helper thread; the previous handler is back afterwards."""
+    s = getattr(signal, signame)
+    before = signal.getsignal(s)
+    ev = _RecordingEvent()
+    with SignalStop(ev) as stop:
+        assert stop is ev and not ev.is_set()
+        assert signal.getsignal(s) is not before
+        for _ in range(200):                 # the main thread keeps taking the event's lock meanwhile
+            ev.clear()
+            ev.wait(1e-4)
+        os.kill(os.getpid(), s)
+        assert ev.wait(5.0), "the signal did not set the stop event"
+        assert ev.setters and all(name == "signal-stop" for name in ev.setters), ev.setters
+    assert signal.getsignal(s) is before
