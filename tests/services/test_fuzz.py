@@ -221,7 +221,27 @@ def test_fuzzed_inputs_are_rejected_and_nothing_moves(tmp_path):
         wc1, wc0 = last["winch"][3], base["winch"][1]
         refused = {k: wc1.get(k, 0) - wc0.get(k, 0) for k in ("goal_jump", "goal_stale", "goals_applied")}
         cc1, cc0 = last["control"][3], base["control"][1]
-        print(f"fuzz: winch counters {refused}; control refused starts {cc1.get('refused', 0) - cc0.get('refused', 0)}")
+        topped_up = 0
+        if refused["goal_jump"] < 1:
+            # every far goal reached the winch late (older than its goal timeout on a loaded machine: judged
+            # stale, not a jump) or was overwritten before a poll: more far goals, each the newest for two
+            # winch cycles, until the winch reports one refused as a jump
+            t_top = time.time_ns()
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                fields, _ = unsafe[0]
+                pubs[M.winch_goal(r.name)].put(M.encode(M.WINCH_GOAL, seq=sent_position, stamp_ns=time.time_ns(),
+                                                        **fields))
+                sent_position += 1
+                topped_up += 1
+                time.sleep(0.010)
+                h = [x for x in r.health.snapshot() if x[0] > t_top and x[1] == "winch"]
+                if h and h[-1][3].get("goal_jump", 0) > wc0.get("goal_jump", 0):
+                    wc1 = h[-1][3]
+                    break
+            refused = {k: wc1.get(k, 0) - wc0.get(k, 0) for k in ("goal_jump", "goal_stale", "goals_applied")}
+        print(f"fuzz: winch counters {refused}" + (f" (after {topped_up} more far goals)" if topped_up else "")
+              + f"; control refused starts {cc1.get('refused', 0) - cc0.get('refused', 0)}")
         assert refused["goal_jump"] >= 1 and refused["goal_stale"] >= 1
         assert refused["goals_applied"] == 0
         assert cc1.get("refused", 0) - cc0.get("refused", 0) >= 1
