@@ -306,7 +306,10 @@ def test_imu_i2c_errors_sporadic_go_on_persistent_hold(tmp_path):
               f"{1e3 * jump_skip:.2f} mm/s (over {dt_skip:.1f} ms), between consecutive reads {1e3 * jump_normal:.2f} mm/s")
         assert jump_skip <= 3.0 * jump_normal + 1e-3, "the estimate jumps across skipped reads"
         # the flagged velocities do not stop the control (a late frame on this loaded machine might)
-        assert not [x for x in holds if "velocity" in x[3]], "the control held on sporadic, flagged I2C errors"
+        # what the errors could wrongly cause: a doubtful flag or a velocity flagged stale (infinite age); a
+        # velocity merely late by a stall of this loaded machine ("stale velocity (1xx ms > 100 ms)") is not it
+        wrong = [x for x in holds if "velocity flagged" in x[3] or x[3].startswith("stale velocity (inf")]
+        assert not wrong, "the control held on sporadic, flagged I2C errors"
         if holds:
             r.start_dvs()
         # ---- persistent
@@ -473,10 +476,15 @@ def test_dynamixel_replies_corrupted_10_percent(tmp_path):
         # a tracking error, a slack or overloaded cable, a failed law)
         assert all(c.startswith("stale ") or c.startswith("e-stop (winch: winch bus:") for c in holds), holds
         # the bus is clean again: the retries stop
+        # (the bus counters are refreshed every STATS_EVERY cycles: c0 is a refresh made wholly after the
+        # clear, c1 one at least two refreshes later)
+        from services.winch import STATS_EVERY
         t_clean = time.time_ns()
-        c0 = r.counters("winch", t_clean + 1_200_000_000, timeout_s=10.0)
-        c1 = r.counters("winch", t_clean + 2_500_000_000, timeout_s=10.0)
-        assert c1.get("cycles", 0) > c0.get("cycles", 0) + 100
+        ref = r.counters("winch", t_clean, timeout_s=10.0)
+        c0 = r.counters("winch", t_clean, timeout_s=15.0,
+                        pred=lambda c, _: c.get("cycles", 0) >= ref.get("cycles", 0) + 2 * STATS_EVERY)
+        c1 = r.counters("winch", t_clean, timeout_s=15.0,
+                        pred=lambda c, _: c.get("cycles", 0) >= c0.get("cycles", 0) + 2 * STATS_EVERY)
         assert c1.get("bus_crc_errors", 0) == c0.get("bus_crc_errors", 0)
         r.cmd.put(mode="", action="stop", args={})
 

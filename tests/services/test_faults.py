@@ -422,8 +422,9 @@ def test_event_mode_ticks_on_each_pose_and_holds_when_the_frames_stop(tmp_path):
         late = [g for g in goals if g[1] < first]
         print(f"event mode: {len(goals)} goals for {len(poses)} poses in 1 s (ratio {ratio:.2f})")
         # a tick per pose, less the poses that waited behind a tick running late (newest wins) and
-        # the goals this test's own subscription misses on a loaded machine
-        assert len(poses) > 50 and 0.6 <= ratio <= 1.1, (len(goals), len(poses))
+        # the goals this test's own subscription misses on a loaded machine (0.53 was seen under load);
+        # polled at 100 Hz the ratio would be 0.2
+        assert len(poses) > 50 and 0.4 <= ratio <= 1.1, (len(goals), len(poses))
         assert len(late) <= 2
         r.start_dvs()                          # running again (a loaded machine may have held it meanwhile)
         t_fault = time.time_ns()

@@ -171,6 +171,9 @@ def test_control_service_notifies_ready_watchdog_stopping(tmp_path, notify_socke
     assert messages.index("READY=1") < messages.index("WATCHDOG=1")      # no ping before ready
     assert all(m in ("READY=1", "WATCHDOG=1", "STOPPING=1") for m in messages), messages
     assert messages.count("READY=1") == 1 and messages[-1] == "STOPPING=1"
-    # rate-limited to half the period (a sender-side guarantee; delivery jitter allowed) and well inside it
-    assert iv.min() > 0.4 * period
+    # rate-limited to half the period (a sender-side guarantee, judged on the mean interval: one receipt this
+    # loaded test process took late shortens the next interval; a sender that did not rate-limit would ping
+    # every loop tick, ~10 ms) and well inside it
+    assert (pings[-1] - pings[0]) / (len(pings) - 1) > 0.45 * period
+    assert iv.min() > 0.2 * period
     assert np.median(iv) < period

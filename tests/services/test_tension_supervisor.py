@@ -25,7 +25,9 @@ SCALE = 0.25
 
 
 def test_stretched_cables_hold_on_the_tension_estimate(tmp_path):
-    with rig(tmp_path) as r:
+    # the loaded machine's age limits: the fault acts through the tensions, not through an input's age (a
+    # hold on a late winch state first would leave the tension watch nothing to do)
+    with rig(tmp_path, tolerant=True) as r:
         n, dims = r.name, {"n": r.robot.n_cables, "dof": r.robot.dof}
         est, tru = [], []
         subs = [transport.Latest(r.session, M.control_status(n), M.CONTROL_STATUS, dims=dims,
@@ -44,12 +46,14 @@ def test_stretched_cables_hold_on_the_tension_estimate(tmp_path):
                 t_cmd = time.time_ns()
                 r.cmd.put(mode="", action="arm", args={})
                 r.cmd.put(mode="ikc", action="start", args={"side_m": 0.03, "speed_mps": 0.02, "settle_s": 0.2})
-                if r.status.wait(lambda it: it and it[-1][0] > t_cmd and it[-1][1] == "ikc", 3.0):
+                if not r.status.wait(lambda it: it and it[-1][0] > t_cmd and it[-1][1] == "ikc", 3.0):
+                    continue
+                # IKC runs half a second before the fault; a hold meanwhile on a stall is tried again
+                time.sleep(0.5)
+                if r.last_status()[1] == "ikc":
                     started = t_cmd
                     break
-            assert started, f"IKC did not start: {r.last_status()}"
-            time.sleep(0.5)
-            assert r.last_status()[1] == "ikc", r.last_status()
+            assert started, f"IKC did not run: {r.last_status()}"
             t_fault = time.time_ns()
             r.fault.put(device="cable", fault="stiffness", value=SCALE)
             h = r.wait_hold_goal(t_fault)

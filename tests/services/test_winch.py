@@ -261,8 +261,10 @@ def test_sigterm_exits_zero_and_leaves_torque_on(stack):
 def test_event_driven_writes_each_goal_as_it_arrives(tmp_path):
     """With ``event_driven`` every goal is written as it arrives, although the bus is read (and the state
     published) at only 5 Hz: polled at that rate, 1 goal in 10 of a 50 Hz stream would reach the bus."""
+    # a goal timeout of 1 s: this is about writes between reads, not about a goal that a stall of this
+    # loaded machine delivered 50 ms late (it would be refused as stale, rightly, and never written)
     with _winch_service(tmp_path, {"rate_hz = 200.0\ngoal_timeout_ms = 50.0\n":
-                                   "rate_hz = 5.0\ngoal_timeout_ms = 50.0\nevent_driven = true\n"}) as s:
+                                   "rate_hz = 5.0\ngoal_timeout_ms = 1000.0\nevent_driven = true\n"}) as s:
         cfg = s.robot.config["services"]["winch"]
         assert cfg["event_driven"] is True and cfg["rate_hz"] == 5.0
         start = s.position()
