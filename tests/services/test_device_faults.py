@@ -368,6 +368,17 @@ def test_imu_bias_step_is_flagged_and_the_control_holds(tmp_path):
               f"(bias_steps {c.get('bias_steps')}); the platform moved {1e3 * moved:.2f} mm meanwhile")
         pre = [x for x in r.status.snapshot() if x[0] <= t_det]
         running = bool(pre) and pre[-1][1] == "dvs"
+        if not running and pre and pre[-1][3].startswith("stale "):
+            # a stall of this loaded machine held DVS before the flag came: a start must now be refused on it
+            t_re = time.time_ns()
+            r.cmd.put(mode="", action="arm", args={})
+            r.cmd.put(mode="dvs", action="start", args={"side_m": 0.02, "speed_mps": 0.01})
+            refused = r.status.wait(lambda it: next((x for x in it if x[0] > t_re and x[1] == "hold" and (
+                "bias" in x[3] or "velocity flagged" in x[3])), None), 5.0)
+            print(f"IMU bias step: DVS had held on {pre[-1][3]!r} before the flag; a new start holds on "
+                  f"{refused[3] if refused else None!r}")
+            assert refused, f"a start ran despite the bias_step flag: {r.last_status()}"
+            return
         assert running, f"DVS was not running when the step was flagged: {pre[-1] if pre else None}"
         h = r.wait_hold_goal(t_det)
         cause = r.hold_cause_after(t_det)

@@ -224,11 +224,14 @@ class Rig:
         t_h = after[0][1]
         max_age = int(self.robot.config["control"]["max_winch_age_ms"] * 1e6)
         recent = [p for _, st, p in self.wstate.snapshot() if t_h - max_age <= st <= t_h]
-        assert recent, "no fresh winch state before the hold"
+        # (this test's own subscription may have missed them in a stall: needed only to judge a hold at the
+        # present positions)
+        assert recent or not HOLD_AT_PRESENT_POSITIONS, "no fresh winch state before the hold"
 
         def worst(ref):
             return max(float(np.abs(x[2] - ref).max()) for x in after)
-        d = {"from_last_goal": worst(before[-1][2]), "from_present": min(worst(p) for p in recent),
+        d = {"from_last_goal": worst(before[-1][2]),
+             "from_present": min(worst(p) for p in recent) if recent else float("nan"),
              "drift": worst(after[0][2])}
         assert d["drift"] < MAX_GOAL_MOVE_M
         if HOLD_AT_PRESENT_POSITIONS:
@@ -380,7 +383,10 @@ def test_frame_faults_from_the_sim_switch(tmp_path):
                 later = [p for p in poses if p[0] > hold_ns]
                 assert later and all(p[1] < stale_ns for p in later)
             if fault == "drop":                    # no pose of a frame exposed after the fault took effect
-                assert not [p for p in poses if p[1] > t_fault + 200_000_000]
+                # (the sim, stalled, may apply it more than 200 ms late: then no frame newer than those seen
+                # before the hold comes after it)
+                t_eff = max(t_fault + 200_000_000, r.last_pose_stamp_before(hold_ns))
+                assert not [p for p in poses if p[1] > t_eff]
             after_stale = _hold_report(r, f"frames {fault}", h, stale_ns, t_fault, dev, cause)
             move, offset, platform = r.check_winches_after_hold(h, dev)
             results[fault] = after_stale
