@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -128,8 +129,23 @@ class Robot:
         return self.exit_points - self.anchor_world(X)
 
     def cable_lengths(self, X) -> np.ndarray:
-        """Inverse kinematics: distances ``l1 = |A_i B_i|`` (m), shape (n,)."""
+        """Inverse kinematics: distances ``l1 = |A_i B_i|`` (m), shape (n,).
+
+        Planar robots take a plain-float path (the control tick calls this several times: numpy's
+        per-call cost on 3-vectors is most of it); it equals the array formula to rounding."""
+        if self.planar:
+            x, z, th = float(X[0]), float(X[1]), float(X[2])
+            if math.isfinite(x) and math.isfinite(z) and math.isfinite(th):
+                c, s = math.cos(th), math.sin(th)
+                return np.array([math.hypot(ax - (x + (bx * c - bz * s)), az - (z + (bx * s + bz * c)))
+                                 for ax, az, bx, bz in self._planar_points])
         return np.linalg.norm(self.cable_vectors(X), axis=1)
+
+    @cached_property
+    def _planar_points(self) -> tuple[tuple[float, float, float, float], ...]:
+        """``(A_x, A_z, B_x, B_z)`` per cable, as floats (the planar path of :meth:`cable_lengths`)."""
+        return tuple((float(a[0]), float(a[1]), float(b[0]), float(b[1]))
+                     for a, b in zip(self.exit_points, self.anchor_points))
 
     def unit_vectors(self, X) -> np.ndarray:
         """Cable unit vectors u_i (n, d), pointing from the platform to the exit points."""

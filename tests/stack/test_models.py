@@ -196,3 +196,20 @@ def test_cable_model_and_position_loop(pisaro2):
     assert loop.natural_frequency == pytest.approx(math.sqrt(2) * w.Kp)
     assert loop.overshoot() == pytest.approx(0.0432, abs=1e-3)
     assert abs(loop.frequency_response(loop.bandwidth_hz())) == pytest.approx(1 / math.sqrt(2))
+
+
+def test_planar_cable_lengths_equal_the_array_formula(pisaro2):
+    """The plain-float planar path of ``Robot.cable_lengths`` against ``|A_i - (t + R b_i)|`` with numpy, over
+    poses across the workspace, and a NaN pose taking the array path (NaN lengths, no exception)."""
+    r = pisaro2
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        X = r.home_pose + rng.uniform([-0.4, -0.4, -1.0], [0.4, 0.4, 1.0])
+        ref = np.linalg.norm(r.exit_points - (X[:2] + r.anchor_points @ geo.rot2(X[2]).T), axis=1)
+        got = r.cable_lengths(X)
+        assert got.shape == (r.n_cables,)
+        np.testing.assert_allclose(got, ref, rtol=1e-13, atol=0.0)
+        np.testing.assert_allclose(r.cable_lengths(list(X)), ref, rtol=1e-13, atol=0.0)
+    with np.errstate(invalid="ignore"):
+        assert np.all(np.isnan(r.cable_lengths(np.array([np.nan, 1.0, 0.0]))))
+        assert np.all(np.isnan(r.cable_lengths(np.array([0.0, 1.0, np.nan]))))
