@@ -340,12 +340,12 @@ def service_main(name: str, run: Callable[[ServiceContext], None], argv=None,
     rt = apply_realtime(name, robot, "process")
 
     signals = SignalStop(stop)
-    signals.__enter__()
     t_close = t_session = None
-    if os.environ.get("RUST_LOG"):
-        import zenoh
-        zenoh.try_init_log_from_env()          # zenoh's own log (e.g. RUST_LOG=zenoh=debug) on stderr
     try:
+        signals.__enter__()
+        if os.environ.get("RUST_LOG"):
+            import zenoh
+            zenoh.try_init_log_from_env()      # zenoh's own log (e.g. RUST_LOG=zenoh=debug), on stdout
         with transport.open_session(zcfg) as session:
             ctx = ServiceContext(name, robot, session, args)
             ctx.stop = stop

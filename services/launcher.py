@@ -202,9 +202,9 @@ def run_cli(args) -> int:
     services = args.services.split(",") if args.services else None
     if args.teleop:
         services = (services or list(ORDER_SIM if args.sim else ORDER_HW)) + ["teleop"]
+    st = Stack(args.config, sim=args.sim, services=services)
     signals = SignalStop()
     stop = signals.__enter__()
-    st = Stack(args.config, sim=args.sim, services=services)
     try:
         st.start()
         print(f"[up] stack of {st.robot.name} running; outside clients connect to "

@@ -255,7 +255,9 @@ class SignalStop:
             pass
         if self._thread is not None:
             self._thread.join(timeout=1.0)
-        for fd in (self._r, self._w):
+        # the read end only once the relay is gone (a number closed under a reading thread may be reused)
+        alive = self._thread is not None and self._thread.is_alive()
+        for fd in (self._w,) if alive else (self._r, self._w):
             try:
                 os.close(fd)
             except OSError:

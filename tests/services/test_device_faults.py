@@ -11,6 +11,7 @@ simulator's shared motor table), and prints the figures.
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import threading
 import time
@@ -42,6 +43,8 @@ FAULT_MOTOR_ID = 2
 """Motor that reports the overload (bus ID; cable index ID - 1 on PiSaRo2)."""
 
 SAMPLE_PERIOD_S = 0.002
+SAMPLER_LAG_NS = 10_000_000
+"""A read of the motor table older than this before a reference time does not stand for the table then."""
 """Period of the test's reads of the emulator's motor table, s."""
 
 DETECT_BOUND_S = 10.0
@@ -63,6 +66,7 @@ class MotorSampler:
         tag = hashlib.sha1(str(run_dir.resolve()).encode()).hexdigest()[:8]
         self.table = MotorTable.open(f"cdpr-{robot.name}-motors-{tag}", robot.n_cables)
         self.log = Log()
+        self.reads: list[int] = []          # time_ns of every read of the table, changed or not
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="motor-sampler", daemon=True)
         self._thread.start()
@@ -76,10 +80,12 @@ class MotorSampler:
             if rows is None:
                 return
             snap = rows[:, cols].astype(np.int64)
+            t = time.time_ns()                 # one stamp for the read and its row (a row is a change)
             key = snap.tobytes()
             if key != last:
                 last = key
-                self.log.append((time.time_ns(), snap[:, 0].copy(), snap[:, 1].copy(), snap[:, 2].copy()))
+                self.log.append((t, snap[:, 0].copy(), snap[:, 1].copy(), snap[:, 2].copy()))
+            self.reads.append(t)
 
     def close(self):
         self._stop.set()
@@ -164,14 +170,20 @@ class DeviceRig(Rig):
 
     def motor_goal_motion(self, t0_ns: int, t1_ns: int, motors) -> float:
         """Largest change (m) of the Goal Position the emulated ``motors`` (indices) hold, from their goal
-        as first read at or after ``t0_ns`` to any goal read up to ``t1_ns``.
+        at ``t0_ns`` to any goal read up to ``t1_ns``.
 
-        A row is stamped when the sampler read the table: on a loaded machine the last row before ``t0_ns``
-        may be tens of ms older than ``t0_ns`` (the goals applied in between are not a motion after it)."""
+        The goal at ``t0_ns`` is the one of the sampler's last read before it. When that read is older than
+        `SAMPLER_LAG_NS` (a stall of the test process on a loaded machine), the goals applied between it and
+        ``t0_ns`` are unknown and the reference is the first read after ``t0_ns`` instead."""
+        reads = list(self.motors.reads)        # before the rows: every read listed has its row
         rows = self.motors.log.snapshot()
-        later = [r[1] for r in rows if t0_ns <= r[0] <= t1_ns]
-        ref = later[0] if later else [r for r in rows if r[0] < t0_ns][-1][1]
-        later = later or [ref]
+        k = bisect.bisect_right(reads, t0_ns)
+        if k and t0_ns - reads[k - 1] <= SAMPLER_LAG_NS:
+            t_ref = reads[k - 1]
+        else:
+            t_ref = reads[k] if k < len(reads) else t0_ns
+        ref = [r for r in rows if r[0] <= t_ref][-1][1]
+        later = [r[1] for r in rows if t_ref < r[0] <= t1_ns] or [ref]
         k = list(motors)
         return max(float(np.abs(self.ticks_to_l2(g)[k] - self.ticks_to_l2(ref)[k]).max()) for g in later)
 

@@ -78,15 +78,15 @@ def test_servo25d_tracking_beats_classic_with_noise(tmp_path):
     assert (tmp_path / "servo25d-fig6.png").stat().st_size > 10_000
 
 
-def _square(directory, attempts: int = 3, **kw) -> dict:
+def _square(directory, attempts: int = 3, late=("stale ",), **kw) -> dict:
     """``run_square_stack`` on a private config in ``directory``; run again (``attempts`` in all) when it
-    ended holding on an input made late by a stall of this loaded machine ("stale ..."): any other end is
-    returned as it is."""
+    ended holding on an input made late by a stall of this loaded machine (a cause starting with one of
+    ``late``): any other end is returned as it is."""
     for k in range(attempts):
         d = directory / f"run{k}"
         d.mkdir(parents=True)
         row = ex.run_square_stack(str(private_config(d)), "dvs-b", log=lambda *_: None, **SMALL_SQUARE, **kw)
-        if row["end_mode"] == "dvs" or not str(row.get("hold_cause", "")).startswith("stale "):
+        if row["end_mode"] == "dvs" or not str(row.get("hold_cause", "")).startswith(tuple(late)):
             return row
         print(f"square held on a late input ({row['hold_cause']}): run again")
     return row
@@ -108,7 +108,9 @@ def test_square_with_corrupted_dynamixel_replies(tmp_path):
     """1 % of the bus replies corrupted: retries are counted, no wrong goal is applied (the driver checks the
     CRC of every reply), and the square still tracks within twice the error of a clean run."""
     clean = _square(tmp_path / "a")
-    noisy = _square(tmp_path / "b", faults=[{"device": "dynamixel", "fault": "corrupt", "rate": 0.01}])
+    # (a late winch state is what corrupted replies could cause: not retried there)
+    noisy = _square(tmp_path / "b", late=("stale pose", "stale velocity"),
+                    faults=[{"device": "dynamixel", "fault": "corrupt", "rate": 0.01}])
     print(f"clean {clean['rms_mm']:.2f} mm, 1 % corrupted replies {noisy['rms_mm']:.2f} mm, "
           f"bus retries {noisy['winch_counters'].get('bus_retries')}, crc errors "
           f"{noisy['winch_counters'].get('bus_crc_errors')}")
