@@ -551,7 +551,8 @@ def test_motor_overload_holds_names_the_motor_and_rearm_resumes(tmp_path):
               f"{1e3 * others_motion:.3f} mm in the second after the detection ({1e3 * others_from_fault:.3f} mm "
               f"from the fault's injection, DVS goals applied before the detection); control goals after the hold "
               f"{1e3 * dev['from_last_goal']:.3f} mm from the last goal; platform moved {1e3 * platform:.2f} mm")
-        assert f"motor {FAULT_MOTOR_ID}" in cause and "e-stop" in cause
+        # the winch state naming the fault or the winch service's e-stop, whichever reached control first
+        assert f"motor {FAULT_MOTOR_ID}" in cause and ("e-stop" in cause or "hardware error 0x20" in cause), cause
         assert c["state"] == "degraded" and c.get("hw_faults") == 1
         assert others_motion < MAX_GOAL_MOVE_M
         # ---- the sim clears its faults: the motor keeps its latched error until a reboot
