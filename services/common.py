@@ -69,7 +69,64 @@ def zenoh_config_for(robot, service: str, override_path: str | None = None, list
         others.append(svc["router_endpoint"])      # clients also see the router (and its token)
     own, others, overrides = secure_plan(robot, service, own, others)
     return transport.make_config(path, mode="peer", listen=own, connect=others, multicast=False, gossip=False,
-                                 overrides=overrides)
+                                 low_latency=service in low_latency_services(robot), overrides=overrides)
+
+
+def low_latency_services(robot) -> frozenset[str]:
+    """``[services].low_latency``: the services whose sessions use zenoh's low-latency transport (see
+    :func:`stack.transport.make_config`; a link uses it only when both of its ends are listed).
+
+    All the listed services that have an endpoint must listen on one host: on a link between two hosts
+    the low-latency transport of zenoh 1.10 did not notice a dead link (a cut veth link between two network
+    namespaces: control had not seen the camera's liveliness token go five leases later), so such a link
+    must keep the queued transport.
+
+    Raises
+    ------
+    ConfigError
+        The value is not a list of service names, or the listed services are on more than one host.
+    """
+    svc = robot.config.get("services") or {}
+    names = svc.get("low_latency", [])
+    if not isinstance(names, list) or not all(isinstance(n, str) and n in SERVICES for n in names):
+        raise ConfigError(robot.source, "services.low_latency",
+                          f"a list of service names among {', '.join(sorted(SERVICES))}")
+    eps = svc.get("endpoints") or {}
+    hosts = {n: _endpoint_host(eps[n]) for n in names if n in eps}
+    if len(set(hosts.values())) > 1:
+        where = ", ".join(f"{n} on {h}" for n, h in sorted(hosts.items()))
+        raise ConfigError(robot.source, "services.low_latency",
+                          f"services of one host only (a link between hosts keeps zenoh's queued transport, whose "
+                          f"lease notices a dead link); got {where}")
+    return frozenset(names)
+
+
+def single_host_plan(robot) -> bool:
+    """Whether every endpoint of ``[services]`` (and the router's) is on one host.
+
+    Only then do the low-latency services also run zenoh on one worker thread
+    (:func:`stack.transport.use_single_worker_runtime`): with it, a service of the two-host plan did not
+    notice a dead link to the other host (the cut veth link of tests/services/test_two_hosts.py: control had
+    not seen the camera's token go five leases later, on zenoh 1.10's queued transport), while on one host
+    a stopped or killed peer is noticed as with zenoh's default runtime (tests/stack/test_low_latency.py).
+    """
+    svc = robot.config.get("services") or {}
+    eps = list((svc.get("endpoints") or {}).values())
+    if svc.get("router_endpoint"):
+        eps.append(svc["router_endpoint"])
+    return len({_endpoint_host(ep) for ep in eps}) <= 1
+
+
+def _endpoint_host(endpoint: str) -> str:
+    """The host part of a zenoh locator (``tcp/192.168.10.2:7451`` -> ``192.168.10.2``); every loopback
+    address and a unix socket are ``"localhost"``."""
+    proto, _, rest = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return "localhost"
+    host = rest.split("#", 1)[0].split("?", 1)[0].rsplit(":", 1)[0].strip("[]")
+    if host in ("localhost", "::1") or host.startswith("127."):
+        return "localhost"
+    return host
 
 
 class _Notifier:
@@ -333,6 +390,8 @@ def service_main(name: str, run: Callable[[ServiceContext], None], argv=None,
     try:
         robot = robot_mod.load(args.config)
         zcfg = session_config(robot) if session_config else zenoh_config_for(robot, name, args.zenoh)
+        if name in low_latency_services(robot) and single_host_plan(robot):
+            transport.use_single_worker_runtime()   # before the session starts zenoh's runtime
     except ConfigError as e:
         print(f"cdpr run {name}: configuration error: {e}", file=sys.stderr)
         return 2

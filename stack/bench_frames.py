@@ -50,10 +50,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _config(listen: list[str], connect: list[str], shm: bool):
+def _config(listen: list[str], connect: list[str], shm: bool, mode: str = "tcp"):
+    """Both ends of the ring and notify modes on zenoh's low-latency transport, as the sim and the camera
+    service (``[services].low_latency``); tcp and zshm on the queued one (a frame does not fit one batch)."""
     from stack import transport
 
     return transport.make_config(None, mode="peer", listen=listen, connect=connect, multicast=False,
+                                 low_latency=mode in ("ring", "notify"),
                                  gossip=False, shared_memory=shm)
 
 
@@ -97,7 +100,7 @@ def _consumer(mode: str, endpoint: str, ring_name: str, n: int, timeout_s: float
         if len(lat) >= n:
             done.set()
 
-    cfg = _config([], [endpoint], shm=(mode == "zshm"))
+    cfg = _config([], [endpoint], shm=(mode == "zshm"), mode=mode)
     with transport.open_session(cfg) as s:
         if mode in ("ring", "notify"):
             sub = transport.Latest(s, messages.sim_frame("bench"), messages.FRAME, on_message=on_frame,
@@ -127,7 +130,7 @@ def run_mode(mode: str, frames: int, rate_hz: float) -> dict:
     frame = np.random.default_rng(0).integers(0, 255, (H, W), dtype=np.uint8)
     ring = FrameRing.create(name, 4, H, W) if mode == "ring" else None
     try:
-        with transport.open_session(_config([endpoint], [], shm=(mode == "zshm"))) as s:
+        with transport.open_session(_config([endpoint], [], shm=(mode == "zshm"), mode=mode)) as s:
             proc.start()
             if not ready.wait(60):
                 raise RuntimeError("consumer did not start")
@@ -179,6 +182,9 @@ def main(argv=None) -> int:
     p.add_argument("--rate", type=float, default=100.0, help="frames per second")
     p.add_argument("--modes", default="ring,notify,tcp,zshm")
     a = p.parse_args(argv)
+    from stack import transport
+
+    transport.use_single_worker_runtime()      # as the stack's services; the consumers inherit it
     print(f"640x480 mono8 ({W * H} B), {a.frames} frames at {a.rate:g} Hz, producer -> consumer process")
     for mode in a.modes.split(","):
         r = run_mode(mode, a.frames, a.rate)

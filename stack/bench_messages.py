@@ -42,10 +42,11 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-def _child(port: int, kind: str, count: int, period_s: float, express: bool, shm: bool) -> int:
+def _child(port: int, kind: str, count: int, period_s: float, express: bool, shm: bool,
+           low_latency: bool = False) -> int:
     """Publisher side: wait for the subscriber, then send ``count`` messages every ``period_s``."""
     cfg = transport.make_config(mode="peer", listen=[], connect=[f"tcp/127.0.0.1:{port}"],
-                                shared_memory=shm)
+                                shared_memory=shm, low_latency=low_latency)
     with transport.open_session(cfg) as session:
         if kind == "small":
             pub = transport.Publisher(session, messages.winch_goal(ROBOT), messages.WINCH_GOAL,
@@ -53,7 +54,7 @@ def _child(port: int, kind: str, count: int, period_s: float, express: bool, shm
             fields = dict(l2=np.array([1.0, 1.1, 1.2]), mode="position")
         else:
             pub = transport.Publisher(session, messages.sim_frame(ROBOT), messages.FRAME,
-                                      express=express)
+                                      express=express, max_bytes=None)
             img = np.random.default_rng(0).integers(0, 255, (480, 640), dtype=np.uint8)
             fields = dict(frame_seq=0, width=640, height=480, pixel_format="mono8", image=img)
         if not pub.wait_matched(30.0):
@@ -70,11 +71,12 @@ def _child(port: int, kind: str, count: int, period_s: float, express: bool, shm
 
 
 def _run(kind: str, count: int, period_s: float, express: bool, shm: bool,
-         direct: bool = False) -> list[float]:
-    """Subscriber side: one-way latencies in seconds."""
+         direct: bool = False, low_latency: bool = False) -> list[float]:
+    """Subscriber side: one-way latencies in seconds (``low_latency``: both sessions on zenoh's low-latency
+    transport, as the stack's services; a 300 KB payload does not fit it)."""
     port = _free_port()
     cfg = transport.make_config(mode="peer", listen=[f"tcp/127.0.0.1:{port}"], connect=[],
-                                shared_memory=shm)
+                                shared_memory=shm, low_latency=low_latency)
     lat: list[float] = []
     done = threading.Event()
     schema = messages.WINCH_GOAL if kind == "small" else messages.FRAME
@@ -94,7 +96,7 @@ def _run(kind: str, count: int, period_s: float, express: bool, shm: bool,
             sub = session.declare_subscriber(key, on_sample)
         child = subprocess.Popen(
             [sys.executable, "-m", "stack.bench_messages", "--child", str(port), kind, str(count),
-             str(period_s), str(int(express)), str(int(shm))],
+             str(period_s), str(int(express)), str(int(shm)), str(int(low_latency))],
             env=dict(os.environ))
         try:
             done.wait(60.0 + count * period_s * 2)
@@ -123,11 +125,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--small", type=int, default=2000, help="small messages per run")
     ap.add_argument("--large", type=int, default=300, help="300 KB messages per run")
-    ap.add_argument("--child", nargs=6, help=argparse.SUPPRESS)
+    ap.add_argument("--child", nargs=7, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
-        port, kind, count, period, express, shm = args.child
-        return _child(int(port), kind, int(count), float(period), bool(int(express)), bool(int(shm)))
+        port, kind, count, period, express, shm, low_latency = args.child
+        return _child(int(port), kind, int(count), float(period), bool(int(express)), bool(int(shm)),
+                      bool(int(low_latency)))
+    transport.use_single_worker_runtime()
 
     fields = dict(X=[0.1, 0.5, 0.02], valid=True, reason="", frame_seq=12,
                   frame_stamp_ns=time.time_ns(), detect_s=3e-4, latency_s=1e-3)
@@ -141,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
           f"(best of 5)")
 
     runs = [
+        ("small WinchGoal, 1 kHz, low-latency, direct", "small", args.small, 1e-3, True, True, True, True),
         ("small WinchGoal, 1 kHz", "small", args.small, 1e-3, False, True, False),
         ("small WinchGoal, 1 kHz, express", "small", args.small, 1e-3, True, True, False),
         ("small WinchGoal, 1 kHz, direct callback", "small", args.small, 1e-3, False, True, True),
@@ -148,8 +153,8 @@ def main(argv: list[str] | None = None) -> int:
         ("300 KB Frame, 100 Hz, plain TCP", "large", args.large, 1e-2, False, False, False),
         ("300 KB Frame, 100 Hz, shm, direct callback", "large", args.large, 1e-2, False, True, True),
     ]
-    for label, kind, count, period, express, shm, direct in runs:
-        _report(label, _run(kind, count, period, express, shm, direct), count)
+    for label, kind, count, period, express, shm, direct, *ll in runs:
+        _report(label, _run(kind, count, period, express, shm, direct, bool(ll and ll[0])), count)
     return 0
 
 

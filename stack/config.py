@@ -26,6 +26,8 @@ from .errors import ConfigError
 
 __all__ = ["Field", "validate", "load_toml", "ROBOT_SCHEMA"]
 
+_SERVICE_NAMES = ("sim", "camera", "imu", "control", "winch", "teleop")
+
 
 @dataclass(frozen=True)
 class Field:
@@ -377,6 +379,11 @@ ROBOT_SCHEMA: dict = {
                            required=False, default={}),
         "run_dir": Field("str", "where the sim links its devices and services keep runtime files",
                          required=False, default="/tmp/cdpr"),
+        "low_latency": Field("list[str]", "services whose sessions use zenoh's low-latency transport (a link "
+                             "uses it when both ends are listed; see stack.transport.make_config)",
+                             required=False, default=[],
+                             check=lambda v: None if set(v) <= set(_SERVICE_NAMES) else
+                             "a list of service names among " + ", ".join(_SERVICE_NAMES)),
         "realtime": {
             "__optional__": True,
             "cpu_dma_latency_us": Field("int", "hold a PM QoS request (/dev/cpu_dma_latency) of this many us in "
@@ -384,7 +391,7 @@ ROBOT_SCHEMA: dict = {
                                         "write access to the device", required=False, min=0, max=1_000_000),
             "fifo_priority": Field("map[int]", "service -> SCHED_FIFO priority of its loop thread (and of the "
                                    "thread a frame or an event-mode tick runs on), where permitted", required=False, default={}, min=1, max=98,
-                                   choices=("sim", "camera", "imu", "control", "winch", "teleop", "router")),
+                                   choices=_SERVICE_NAMES + ("router",)),
             "fifo_scope": Field("str", "loop: SCHED_FIFO for the service's loop thread only; process: for every "
                                 "thread of it, Zenoh's included (as systemd's CPUSchedulingPolicy)", required=False,
                                 default="loop", choices=("loop", "process")),

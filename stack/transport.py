@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -40,6 +41,21 @@ log = logging.getLogger(__name__)
 MSGPACK = "application/msgpack"
 """Zenoh encoding of every payload; the schema is ``"<name>/<version>"`` (see Schema.encoding)."""
 
+MAX_PAYLOAD_BYTES = 16 * 1024
+"""Largest payload a :class:`Publisher` sends by default. Zenoh's low-latency transport carries a message
+in one batch and does not fragment: a larger one is dropped without an error on either side (measured
+with eclipse-zenoh 1.10: 30 KB arrive, 60 KB do not). Every schema of the stack but an inline FRAME
+image stays far below it (their strings, lists and maps are bounded)."""
+
+LOW_LATENCY_OVERRIDES = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
+"""Zenoh keys of the low-latency unicast transport (:func:`make_config` ``low_latency=True``)."""
+
+SINGLE_WORKER_RUNTIME = ("(rx: (worker_threads: 1), tx: (handover: rx), app: (handover: rx), "
+                         "net: (handover: rx), acc: (handover: rx))")
+"""``ZENOH_RUNTIME`` (RON) of the stack's low-latency services: every zenoh runtime of the process handed
+over to one tokio worker thread, so that a socket wake-up runs the receive task and the subscriber's callback
+on the thread that polled it, with no hand-off between zenoh's threads."""
+
 
 # --------------------------------------------------------------------------------------------------
 # Config and session
@@ -49,7 +65,8 @@ MSGPACK = "application/msgpack"
 def make_config(path: str | Path | None = None, *, mode: str | None = None,
                 listen: Sequence[str] | None = None, connect: Sequence[str] | None = None,
                 multicast: bool = False, gossip: bool | None = None, timestamping: bool = True,
-                shared_memory: bool = True, overrides: Mapping[str, Any] | None = None) -> "zenoh.Config":
+                shared_memory: bool = True, low_latency: bool = False,
+                overrides: Mapping[str, Any] | None = None) -> "zenoh.Config":
     """Build a ``zenoh.Config`` from an optional JSON5 file and explicit overrides.
 
     Zenoh calls: ``zenoh.Config.from_file(path)`` (or ``zenoh.Config()``), then
@@ -74,6 +91,16 @@ def make_config(path: str | Path | None = None, *, mode: str | None = None,
     shared_memory : bool
         ``transport/shared_memory/enabled``: large payloads between processes of one host go through
         zenoh's shared-memory pool.
+    low_latency : bool
+        Zenoh's low-latency unicast transport (:data:`LOW_LATENCY_OVERRIDES`; it needs QoS off). It is
+        negotiated per link and used only where both ends enable it; elsewhere the queued transport
+        stays. A put is then encoded and written to the socket on the caller's thread: no tx queue, no
+        batching, no hand-off to zenoh's tx task (about half the one-way latency between processes
+        here). The costs: no priorities, no fragmentation (see :data:`MAX_PAYLOAD_BYTES`), and congestion
+        control does not apply: a put waits for the socket when a peer on such a link stops reading,
+        until the peer's lease expires. The stack therefore enables it only in its own services, whose
+        receive callbacks are short; tools that may stall (monitor, recorder, scripts) keep the queued
+        transport, on which a put to a slow subscriber is dropped after at most 1 ms.
     overrides : mapping, optional
         Further ``{key: value}`` pairs, values given as Python objects (serialised to JSON).
 
@@ -109,6 +136,8 @@ def make_config(path: str | Path | None = None, *, mode: str | None = None,
         items["scouting/gossip/enabled"] = bool(gossip)
     items["timestamping/enabled"] = bool(timestamping)
     items["transport/shared_memory/enabled"] = bool(shared_memory)
+    if low_latency:
+        items.update(LOW_LATENCY_OVERRIDES)
     items.update(overrides or {})
     for k, v in items.items():
         try:
@@ -116,6 +145,16 @@ def make_config(path: str | Path | None = None, *, mode: str | None = None,
         except Exception as exc:
             raise ConfigError(where, k, f"a value zenoh accepts ({exc})") from None
     return cfg
+
+
+def use_single_worker_runtime(environ: "dict[str, str] | os._Environ[str] | None" = None) -> str:
+    """Ask for :data:`SINGLE_WORKER_RUNTIME` in this process unless ``ZENOH_RUNTIME`` is already set.
+
+    Zenoh reads ``ZENOH_RUNTIME`` once, when its first runtime starts (the first session): call this
+    before it. Returns the value in force (an operator's own ``ZENOH_RUNTIME`` wins).
+    """
+    env = os.environ if environ is None else environ
+    return env.setdefault("ZENOH_RUNTIME", SINGLE_WORKER_RUNTIME)
 
 
 @contextmanager
@@ -183,6 +222,9 @@ class Publisher:
         Publish only while a matching subscriber exists (``Publisher.declare_matching_listener``):
         high-rate diagnostics (raw IMU samples, ground truth) cost nothing when nobody records them.
         :meth:`put` then returns -1 without encoding.
+    max_bytes : int or None
+        Largest payload sent (default :data:`MAX_PAYLOAD_BYTES`); None: no limit (an inline FRAME image
+        on the queued transport, as the frame benchmark's baseline).
 
     Attributes
     ----------
@@ -192,10 +234,12 @@ class Publisher:
 
     def __init__(self, session: "zenoh.Session", key: str, schema: Schema, *,
                  dims: Mapping[str, int] | None = None, express: bool = False, drop: bool = True,
-                 priority: str | None = None, lazy: bool = False):
+                 priority: str | None = None, lazy: bool = False,
+                 max_bytes: int | None = MAX_PAYLOAD_BYTES):
         import zenoh
 
         self.key = key
+        self.max_bytes = max_bytes
         self.schema = schema
         self.dims = dict(dims) if dims else None
         self.seq = Sequencer()
@@ -228,7 +272,8 @@ class Publisher:
         Raises
         ------
         MessageError
-            The fields do not validate (nothing is sent, the sequence number is not consumed).
+            The fields do not validate, or the payload is over `max_bytes` (nothing is sent, the
+            sequence number is not consumed).
         """
         if self.lazy and not self._matched.is_set():
             return -1          # nobody listens: skip the encoding (sequence numbers stay contiguous)
@@ -236,14 +281,29 @@ class Publisher:
         payload = messages.encode(self.schema, seq=seq,
                                   stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
                                   dims=self.dims, **fields)
+        if self.max_bytes is not None and len(payload) > self.max_bytes:
+            self._too_large(payload)
         self.seq()
         self.last_payload = payload       # before the put: a get() right after the sample sees it
         self._pub.put(payload)
         return seq
 
     def put_payload(self, payload: bytes):
-        """Publish an already encoded payload as is (relays, replays, fault-injection tests)."""
+        """Publish an already encoded payload as is (relays, replays, fault-injection tests).
+
+        Raises
+        ------
+        MessageError
+            The payload is over `max_bytes` (nothing is sent).
+        """
+        if self.max_bytes is not None and len(payload) > self.max_bytes:
+            self._too_large(payload)
         self._pub.put(payload)
+
+    def _too_large(self, payload: bytes):
+        raise MessageError(f"{self.key}: {self.schema.name} payload of {len(payload)} B is over this "
+                           f"publisher's {self.max_bytes} B (zenoh's low-latency transport drops a message "
+                           "that does not fit one batch): not sent")
 
     @property
     def matched(self) -> bool:

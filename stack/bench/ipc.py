@@ -4,9 +4,10 @@
   against the same frame in a plain Zenoh put over TCP (shared memory off), with the user-space copies
   per frame (:func:`stack.bench_frames.run_mode`).
 - Control messages (WinchGoal, 3 cables) one-way between processes at 1 kHz
-  (:func:`stack.bench_messages._run`): the stack's path for goals (express publisher, decoded on zenoh's
-  receiving thread as ``transport.Latest(direct=True)`` in the event-driven winch) against the same
-  message to zenoh-python's default callback thread; again with the CPU latency request where permitted.
+  (:func:`stack.bench_messages._run`): the stack's path for goals (zenoh's low-latency transport between
+  two services of ``[services].low_latency``, express publisher, decoded on zenoh's receiving thread as
+  ``transport.Latest(direct=True)`` in the event-driven winch, one zenoh worker thread per process) against
+  the same message on zenoh's queued transport; again with the CPU latency request where permitted.
 - Winch cycle: :class:`stack.devices.dynamixel.WinchBus` ``cycle()`` (GroupSyncWrite of 3 goals +
   GroupSyncRead of current, velocity and position) against :class:`sim.dynamixel.server.BusServerProcess`
   in its own process, with and without modelled wire time; baseline: the bare dynamixel_sdk cycle of
@@ -14,6 +15,8 @@
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 
@@ -83,15 +86,16 @@ def messages(n: int) -> list[dict]:
     def trimmed(lat):
         return lat[min(10, len(lat) // 10):]          # connection warm-up, as bench_messages._report
 
-    # the stack's path for a goal: express publisher (control), decoded on zenoh's receiving thread
-    # (the event-driven winch's Latest(direct=True)); baseline: zenoh-python's default callback thread
-    stack_path = trimmed(bm._run("small", n, 1e-3, True, True, True))
-    indirect = trimmed(bm._run("small", n, 1e-3, True, True, False))
+    # the stack's path for a goal: low-latency transport, express publisher (control), decoded on zenoh's
+    # receiving thread (the event-driven winch's Latest(direct=True)); baseline: the queued transport
+    stack_path = trimmed(bm._run("small", n, 1e-3, True, True, True, low_latency=True))
+    queued = trimmed(bm._run("small", n, 1e-3, True, True, True, low_latency=False))
     m, p = stats_us(stack_path)
-    bm_, bp = stats_us(indirect)
-    base = "same message to a callback on zenoh-python's own callback thread (Latest default)"
-    note = (f"WinchGoal (3 cables) at 1 kHz, express, decoded on zenoh's receiving thread as the event-driven "
-            f"winch does; {len(stack_path)} and {len(indirect)} of {n} kept (first 10 dropped as warm-up); "
+    bm_, bp = stats_us(queued)
+    base = "same message and callback on zenoh's queued transport (tx queue + tx task, QoS on)"
+    note = (f"WinchGoal (3 cables) at 1 kHz, express, zenoh's low-latency transport, decoded on zenoh's receiving "
+            f"thread as the event-driven winch does, ZENOH_RUNTIME {os.environ.get('ZENOH_RUNTIME', 'default')!r}; "
+            f"{len(stack_path)} and {len(queued)} of {n} kept (first 10 dropped as warm-up); "
             "stamp_ns before encode -> subscriber callback after decode, same host clock")
     figs = [
         figure("messages.control_median", "control message one-way between processes, median", m, "us",
@@ -102,7 +106,7 @@ def messages(n: int) -> list[dict]:
     req = latency_request()
     if req is not None:
         with req:
-            rt = trimmed(bm._run("small", n, 1e-3, True, True, True))
+            rt = trimmed(bm._run("small", n, 1e-3, True, True, True, low_latency=True))
         rm, rp = stats_us(rt)
         rbase = "the same path without the request (messages.control_median / _p99)"
         figs += [

@@ -88,6 +88,9 @@ def run(quick: bool = False, samples: int | None = None, topics=None, log=print)
     pp = os.environ.get("PYTHONPATH", "")
     if str(ROOT) not in pp.split(os.pathsep):                   # children run `python -m stack...`
         os.environ["PYTHONPATH"] = str(ROOT) + (os.pathsep + pp if pp else "")
+    from stack import transport
+
+    zenoh_runtime = transport.use_single_worker_runtime()   # as the stack's services (and children) run
     c = _counts(quick, samples)
     figures, errors, took = [], {}, {}
     t_start = time.time()
@@ -113,7 +116,7 @@ def run(quick: bool = False, samples: int | None = None, topics=None, log=print)
     meta = {"quick": quick, "counts": c, "started_unix": t_start, "duration_s": time.time() - t_start,
             "topic_s": took, "host": platform.node(), "cpus": os.cpu_count(), "loadavg_start": load_start,
             "loadavg_end": list(os.getloadavg()),
-            "python": sys.version.split()[0], "targets_met": sum(bool(f["met"]) for f in met),
+            "python": sys.version.split()[0], "zenoh_runtime": zenoh_runtime, "targets_met": sum(bool(f["met"]) for f in met),
             "targets": len(met),
             "caveat": "shared machine: compare medians and ratios; absolute p99s move with the load"}
     return {"meta": meta, "figures": figures, "errors": errors}
