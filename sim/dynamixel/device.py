@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 import random
+import struct
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Protocol
@@ -51,31 +52,36 @@ _READ_INSTRUCTIONS = (p.READ, p.SYNC_READ, p.BULK_READ, p.FAST_SYNC_READ, p.FAST
 _BROADCAST_REPLIES = (p.PING, p.SYNC_READ, p.BULK_READ, p.FAST_SYNC_READ, p.FAST_BULK_READ)
 
 
-def _layout(f: Field) -> tuple[int, int, int, bool, int, int]:
+_FORMATS = {(1, False): "<B", (1, True): "<b", (2, False): "<H", (2, True): "<h", (4, False): "<I", (4, True): "<i"}
+
+
+def _layout(f: Field) -> tuple[int, struct.Struct, int, int]:
     bits = 8 * f.size
     lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if f.signed else (0, (1 << bits) - 1)
-    return f.address, f.end, f.size, f.signed, lo, hi
+    return f.address, struct.Struct(_FORMATS[(f.size, f.signed)]), lo, hi
 
 
 _LAYOUT = MappingProxyType({f.name: _layout(f) for f in xm430.CONTROL_TABLE})
 
 
 class ControlTable:
-    """Byte memory of the control table with by-name access (no access checks here)."""
+    """Byte memory of the control table with by-name access (no access checks here).
+
+    A field is read and stored in place with a precompiled ``struct`` (no slice copies): the emulator reads
+    some 80 fields and stores some 40 per bus cycle of three motors."""
 
     def __init__(self) -> None:
         self.memory = bytearray(TABLE_END)
 
     def __getitem__(self, name: str) -> int:
-        a, e, _, s, _, _ = _LAYOUT[name]
-        return int.from_bytes(self.memory[a:e], "little", signed=s)
+        a, st, _, _ = _LAYOUT[name]
+        return st.unpack_from(self.memory, a)[0]
 
     def set(self, name: str, value: int) -> None:
         """Store ``value`` (clipped to the field's width) without any rule check."""
-        a, e, n, s, lo, hi = _LAYOUT[name]
+        a, st, lo, hi = _LAYOUT[name]
         v = int(value)
-        v = lo if v < lo else hi if v > hi else v
-        self.memory[a:e] = v.to_bytes(n, "little", signed=s)
+        st.pack_into(self.memory, a, lo if v < lo else hi if v > hi else v)
 
     def read(self, address: int, length: int) -> bytes:
         return bytes(self.memory[address:address + length])
