@@ -8,7 +8,8 @@ Prints encode+decode time of a Pose in this process, then the one-way latency, p
 ``stamp_ns`` (taken just before encode) to the subscriber's callback after decode (same host, same
 wall clock), median and p99, for
 
-- a small control message (WinchGoal, 3 cables, about 80 B), batched and ``express``;
+- a small control message (WinchGoal, 3 cables, about 80 B), batched and ``express``, and on zenoh's
+  low-latency transport as between the stack's services (:func:`stack.transport.make_config`);
 - a 300 KB payload (a 640x480 mono8 Frame), with zenoh's shared-memory transport on and off;
 - with the subscriber's callback on a Python thread of its own (zenoh's default, as
   ``transport.Latest``) and on zenoh's receiving thread (``Latest(direct=True)``).
