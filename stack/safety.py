@@ -70,15 +70,31 @@ def freshness_cause(ages: dict, limits: Limits, required) -> str | None:
 
 
 def limit_goal_step(prev, goal, max_speed: float, dt: float):
-    """Clamp each cable's goal change to ``max_speed * dt``; returns (goal, clamped)."""
+    """Clamp each cable's goal change to ``max_speed * dt``; returns (goal, clamped).
+
+    Per tick on 3 or 8 cables: plain floats (a NaN passes through unclamped, as with ``np.clip``, for
+    :func:`goal_cause` to refuse)."""
     goal = np.asarray(goal, float)
     if prev is None:
         return goal, False
     prev = np.asarray(prev, float)
+    if prev.shape != goal.shape or goal.ndim != 1:
+        d = np.clip(goal - prev, -max_speed * max(dt, 0.0), max_speed * max(dt, 0.0))  # broadcasting rules
+        out = prev + d
+        return out, bool(np.any(np.abs(out - goal) > 1e-12))
     step = max_speed * max(dt, 0.0)
-    d = np.clip(goal - prev, -step, step)
-    out = prev + d
-    return out, bool(np.any(np.abs(out - goal) > 1e-12))
+    out, clamped = [], False
+    for g, p in zip(goal.tolist(), prev.tolist()):
+        d = g - p
+        if d > step:
+            d = step
+        elif d < -step:
+            d = -step
+        o = p + d
+        out.append(o)
+        if abs(o - g) > 1e-12:
+            clamped = True
+    return np.array(out), clamped
 
 
 def goal_cause(goal, n: int) -> str | None:
@@ -86,16 +102,17 @@ def goal_cause(goal, n: int) -> str | None:
     g = np.asarray(goal, float)
     if g.shape != (n,):
         return f"goal of shape {g.shape}, expected ({n},)"
-    if not np.all(np.isfinite(g)):
+    vals = g.tolist()
+    if not all(map(math.isfinite, vals)):
         return "non-finite goal"
-    if np.any(g <= 0.0):
+    if any(v <= 0.0 for v in vals):
         return "non-positive cable length"
     return None
 
 
 def pose_error_cause(e, limits: Limits, dim: int) -> str | None:
     """Tracking error too large: the law's model no longer matches the robot."""
-    err = float(np.linalg.norm(np.asarray(e, float)[:dim]))
+    err = math.sqrt(sum(x * x for x in np.asarray(e, float)[:dim].tolist()))   # plain floats, per tick
     if err > limits.max_pose_error:
         return f"pose error {1e3 * err:.0f} mm > {1e3 * limits.max_pose_error:.0f} mm"
     return None
@@ -156,15 +173,16 @@ def estimated_tensions(robot, X, l2) -> np.ndarray:
 
 def tension_estimate_cause(tau_est, l2, robot, limits: Limits) -> str | None:
     """A cable whose estimated tension is beyond the bound or that is slack by more than the margin."""
-    tau_est = np.asarray(tau_est, float)
-    if not np.all(np.isfinite(tau_est)):
+    tau = np.asarray(tau_est, float).ravel().tolist()     # plain floats: 3 or 8 cables, every tick
+    if not all(map(math.isfinite, tau)):
         return "non-finite tension estimate"
-    i = int(np.argmax(tau_est))
-    if tau_est[i] > limits.max_estimated_tension:
-        return (f"cable {i} tension estimated from its elongation {tau_est[i]:.0f} N > "
+    i = max(range(len(tau)), key=tau.__getitem__)         # the first largest, as np.argmax
+    if tau[i] > limits.max_estimated_tension:
+        return (f"cable {i} tension estimated from its elongation {tau[i]:.0f} N > "
                 f"{limits.max_estimated_tension:.0f} N")
-    slack = -tau_est * np.asarray(l2, float) / robot.k_s
-    j = int(np.argmax(slack))
+    slack = [-t * l / k for t, l, k in zip(tau, np.broadcast_to(np.asarray(l2, float), (len(tau),)).tolist(),
+                                           np.broadcast_to(robot.k_s, (len(tau),)).tolist())]
+    j = max(range(len(slack)), key=slack.__getitem__)
     if slack[j] > limits.max_slack_m:
         return f"cable {j} slack by {1e3 * slack[j]:.0f} mm (estimated from its elongation)"
     return None

@@ -1,0 +1,116 @@
+"""The per-tick safety checks on plain floats against their numpy formulas (begey2019 eq. 1 and 14 for
+the tension estimate), on random goals and tensions including clamps, NaN, inf and non-positive values."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from stack import robot as robot_mod, safety  # noqa: E402
+
+
+def _step_oracle(prev, goal, max_speed, dt):
+    step = max_speed * max(dt, 0.0)
+    out = prev + np.clip(goal - prev, -step, step)
+    return out, bool(np.any(np.abs(out - goal) > 1e-12))
+
+
+def _goal_oracle(g, n):
+    if g.shape != (n,):
+        return f"goal of shape {g.shape}, expected ({n},)"
+    if not np.all(np.isfinite(g)):
+        return "non-finite goal"
+    if np.any(g <= 0.0):
+        return "non-positive cable length"
+    return None
+
+
+def _tension_oracle(tau, l2, k_s, limits):
+    if not np.all(np.isfinite(tau)):
+        return "non-finite tension estimate"
+    i = int(np.argmax(tau))
+    if tau[i] > limits.max_estimated_tension:
+        return (f"cable {i} tension estimated from its elongation {tau[i]:.0f} N > "
+                f"{limits.max_estimated_tension:.0f} N")
+    slack = -tau * l2 / k_s
+    j = int(np.argmax(slack))
+    if slack[j] > limits.max_slack_m:
+        return f"cable {j} slack by {1e3 * slack[j]:.0f} mm (estimated from its elongation)"
+    return None
+
+
+@pytest.mark.parametrize("n", [3, 8])
+def test_limit_goal_step_matches_numpy(n):
+    rng = np.random.default_rng(n)
+    clamped_seen = free_seen = 0
+    for k in range(2000):
+        prev = 1.0 + rng.normal(0, 0.1, n)
+        goal = prev + rng.normal(0, float(rng.choice([1e-5, 2e-3])), n)
+        if k % 97 == 0:
+            goal[rng.integers(n)] = np.nan
+        dt = float(rng.choice([0.002, 0.01, 0.0, -0.001]))
+        got, clamped = safety.limit_goal_step(prev, goal, 0.1, dt)
+        want, want_clamped = _step_oracle(prev, goal, 0.1, dt)
+        np.testing.assert_array_equal(got, want)       # bit for bit, NaN where the goal had one
+        assert clamped is want_clamped
+        clamped_seen += clamped
+        free_seen += not clamped
+    assert clamped_seen > 100 and free_seen > 100      # both branches were exercised
+    g, c = safety.limit_goal_step(None, [1.0, 2.0, 3.0], 0.1, 0.01)
+    assert c is False and g.tolist() == [1.0, 2.0, 3.0]
+
+
+def test_limit_goal_step_keeps_numpy_rules_for_other_shapes():
+    with pytest.raises(ValueError):                     # a size change is not silently truncated
+        safety.limit_goal_step(np.ones(3), np.ones(4), 0.1, 0.01)
+    out, clamped = safety.limit_goal_step(np.ones(3), 2.0, 0.1, 0.01)   # scalar goal broadcasts as before
+    assert clamped and out.tolist() == [1.001] * 3
+
+
+@pytest.mark.parametrize("goal", [[1.0, 1.1, 1.2], [1.0, np.nan, 1.2], [1.0, np.inf, 1.0], [1.0, 0.0, 1.2],
+                                  [1.0, -0.5, np.nan], [1.0, 1.0], [[1.0, 1.0, 1.0]], []])
+def test_goal_cause_matches_numpy(goal):
+    g = np.asarray(goal, float)
+    assert safety.goal_cause(goal, 3) == _goal_oracle(g, 3)
+
+
+def test_tension_estimate_cause_matches_numpy():
+    r = robot_mod.load(ROOT / "configs" / "pisaro2.toml")
+    limits = safety.Limits.from_robot(r)
+    rng = np.random.default_rng(5)
+    causes = set()
+    for k in range(3000):
+        tau = rng.normal(20.0, 25.0, 3) * rng.choice([1.0, 4.0, 40.0])
+        if k % 101 == 0:
+            tau[rng.integers(3)] = np.inf if k % 2 else np.nan
+        if k % 53 == 0:
+            tau[:] = tau.max()                              # ties: the first cable is named, as np.argmax
+        l2 = rng.uniform(0.3, 1.5, 3)
+        got = safety.tension_estimate_cause(tau, l2, r, limits)
+        assert got == _tension_oracle(tau, l2, r.k_s, limits)
+        causes.add(None if got is None else got.split(" ")[0] + (" slack" if "slack" in got else ""))
+    assert {None, "non-finite", "cable", "cable slack"} <= causes
+
+
+def test_pose_error_cause_matches_numpy():
+    r = robot_mod.load(ROOT / "configs" / "pisaro2.toml")
+    limits = safety.Limits.from_robot(r)
+    rng = np.random.default_rng(9)
+    held = 0
+    for k in range(2000):
+        e = rng.normal(0.0, limits.max_pose_error * 0.8, 3)
+        err = float(np.linalg.norm(e[:2]))
+        want = (f"pose error {1e3 * err:.0f} mm > {1e3 * limits.max_pose_error:.0f} mm"
+                if err > limits.max_pose_error else None)
+        got = safety.pose_error_cause(e, limits, 2)
+        if abs(err - limits.max_pose_error) > 1e-12:        # away from the last bit of the threshold
+            assert got == want
+        held += got is not None
+    assert 100 < held < 1900
+    assert safety.pose_error_cause([np.nan, 0.0, 0.0], limits, 2) is None   # as numpy: NaN > limit is False
