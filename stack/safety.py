@@ -168,7 +168,11 @@ def estimated_tensions(robot, X, l2) -> np.ndarray:
     with the measured pose X (camera) and the free lengths l2 (winch encoders). A negative value is a
     slack cable (``l1 < l2``), by ``-tau l2 / k_s`` metres."""
     l2 = np.asarray(l2, float)
-    return robot.k_s / l2 * (robot.cable_lengths(X) - l2)
+    l1 = robot.cable_lengths(X)
+    n = l1.shape[0]
+    if l2.shape != (n,):
+        return robot.k_s / l2 * (l1 - l2)          # numpy's broadcasting (and its errors) for other shapes
+    return np.array([k / b * (a - b) for k, a, b in zip(_per_cable(robot.k_s, n), l1.tolist(), l2.tolist())])
 
 
 def tension_estimate_cause(tau_est, l2, robot, limits: Limits) -> str | None:
@@ -180,12 +184,19 @@ def tension_estimate_cause(tau_est, l2, robot, limits: Limits) -> str | None:
     if tau[i] > limits.max_estimated_tension:
         return (f"cable {i} tension estimated from its elongation {tau[i]:.0f} N > "
                 f"{limits.max_estimated_tension:.0f} N")
-    slack = [-t * l / k for t, l, k in zip(tau, np.broadcast_to(np.asarray(l2, float), (len(tau),)).tolist(),
-                                           np.broadcast_to(robot.k_s, (len(tau),)).tolist())]
+    slack = [-t * l / k for t, l, k in zip(tau, _per_cable(l2, len(tau)), _per_cable(robot.k_s, len(tau)))]
     j = max(range(len(slack)), key=slack.__getitem__)
     if slack[j] > limits.max_slack_m:
         return f"cable {j} slack by {1e3 * slack[j]:.0f} mm (estimated from its elongation)"
     return None
+
+
+def _per_cable(x, n: int) -> list[float]:
+    """``x`` (n values, or one for all) as n plain floats; ``np.broadcast_to`` only when it is not n values."""
+    a = np.asarray(x, float)
+    if a.shape != (n,):
+        a = np.broadcast_to(a, (n,))
+    return a.tolist()
 
 
 class TensionWatch:

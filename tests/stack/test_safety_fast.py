@@ -114,3 +114,15 @@ def test_pose_error_cause_matches_numpy():
         held += got is not None
     assert 100 < held < 1900
     assert safety.pose_error_cause([np.nan, 0.0, 0.0], limits, 2) is None   # as numpy: NaN > limit is False
+
+
+def test_estimated_tensions_match_numpy():
+    r = robot_mod.load(ROOT / "configs" / "pisaro2.toml")
+    rng = np.random.default_rng(11)
+    for _ in range(500):
+        X = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.uniform(-0.3, 0.3)])
+        l2 = r.cable_lengths(X) * rng.uniform(0.98, 1.01, 3)
+        want = r.k_s / l2 * (r.cable_lengths(X) - l2)
+        np.testing.assert_array_equal(safety.estimated_tensions(r, X, l2), want)
+    with pytest.raises(ValueError):                           # a wrong size is an error, as before
+        safety.estimated_tensions(r, np.zeros(3), np.ones(4))
