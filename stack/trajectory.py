@@ -66,21 +66,26 @@ class Square:
         return np.array([[-a, -a], [a, -a], [a, a], [-a, a], [-a, -a]])
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(X*, X*_dot, X*_ddot) at time t (s)."""
-        c = np.asarray(self.center, float)
-        X = c.copy()
-        Xd = np.zeros_like(c)
-        Xdd = np.zeros_like(c)
+        """(X*, X*_dot, X*_ddot) at time t (s).
+
+        Sampled every control tick: plain floats (the same operations in the same order as the array
+        formula ``X[:2] = c[:2] + p0 + s d``, so the same values to the bit)."""
+        X = [float(v) for v in self.center]
+        Xd = [0.0] * len(X)
+        Xdd = [0.0] * len(X)
         T = self.side_time
         tt = min(max(t - self.start_s, 0.0), 4.0 * T)
         k = min(int(tt // T), 3)
         s, ds, dds = min_jerk((tt - k * T) / T)
-        p0, p1 = self.corners[k], self.corners[k + 1]
-        d = p1 - p0
-        X[:2] = c[:2] + p0 + s * d
-        Xd[:2] = ds / T * d
-        Xdd[:2] = dds / (T * T) * d
-        return X, Xd, Xdd
+        a = 0.5 * self.side_m
+        corners = ((-a, -a), (a, -a), (a, a), (-a, a), (-a, -a))
+        p0, p1 = corners[k], corners[k + 1]
+        for i in (0, 1):
+            d = p1[i] - p0[i]
+            X[i] = X[i] + p0[i] + s * d
+            Xd[i] = ds / T * d
+            Xdd[i] = dds / (T * T) * d
+        return np.array(X), np.array(Xd), np.array(Xdd)
 
     def sample_many(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         out = [self.sample(float(ti)) for ti in np.atleast_1d(t)]

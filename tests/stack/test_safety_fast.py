@@ -1,5 +1,6 @@
-"""The per-tick safety checks on plain floats against their numpy formulas (begey2019 eq. 1 and 14 for
-the tension estimate), on random goals and tensions including clamps, NaN, inf and non-positive values."""
+"""The per-tick safety checks and the square's sampling on plain floats against their numpy formulas
+(begey2019 eq. 1 and 14 for the tension estimate), on random goals and tensions including clamps, NaN, inf
+and non-positive values."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from stack import robot as robot_mod, safety  # noqa: E402
+from stack.trajectory import Square, min_jerk  # noqa: E402
 
 
 def _step_oracle(prev, goal, max_speed, dt):
@@ -126,3 +128,26 @@ def test_estimated_tensions_match_numpy():
         np.testing.assert_array_equal(safety.estimated_tensions(r, X, l2), want)
     with pytest.raises(ValueError):                           # a wrong size is an error, as before
         safety.estimated_tensions(r, np.zeros(3), np.ones(4))
+
+
+def _square_oracle(sq, t):
+    c = np.asarray(sq.center, float)
+    X, Xd, Xdd = c.copy(), np.zeros_like(c), np.zeros_like(c)
+    T = sq.side_time
+    tt = min(max(t - sq.start_s, 0.0), 4.0 * T)
+    k = min(int(tt // T), 3)
+    s, ds, dds = min_jerk((tt - k * T) / T)
+    p0, p1 = sq.corners[k], sq.corners[k + 1]
+    d = p1 - p0
+    X[:2] = c[:2] + p0 + s * d
+    Xd[:2] = ds / T * d
+    Xdd[:2] = dds / (T * T) * d
+    return X, Xd, Xdd
+
+
+@pytest.mark.parametrize("center", [(0.1, 0.52, 0.02), (0.0, 0.0, 0.0, 0.1, 0.2, 0.3)])
+def test_square_sample_matches_the_array_formula(center):
+    sq = Square(center=center, side_m=0.21, speed_mps=0.11, start_s=0.5)
+    for t in np.concatenate([np.linspace(-1.0, 0.6 + sq.duration, 3001), [0.5, 0.5 + sq.side_time]]):
+        for got, want in zip(sq.sample(float(t)), _square_oracle(sq, float(t))):
+            np.testing.assert_array_equal(got, want)
