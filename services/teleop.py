@@ -313,9 +313,19 @@ class InjectedSource(EventSource):
                 os.unlink(self.path)
             except FileNotFoundError:
                 pass
+            # the path appears only once the socket listens (bind a temporary name, listen, rename): a
+            # client that waits for the path never connects between the bind and the listen
+            tmp = f"{self.path}.{os.getpid()}.tmp"
             s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            s.bind(self.path)
-            s.listen(1)
+            try:
+                s.bind(tmp)
+                s.listen(1)
+                os.replace(tmp, self.path)
+            except BaseException:
+                s.close()
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+                raise
             self._server = s
         return self._server
 

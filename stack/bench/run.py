@@ -84,7 +84,21 @@ def print_figure(f: dict, out=None) -> None:
 
 
 def run(quick: bool = False, samples: int | None = None, topics=None, log=print) -> dict:
-    """Run the benchmarks; returns ``{"meta": ..., "figures": [...], "errors": {...}}``."""
+    """Run the benchmarks; returns ``{"meta": ..., "figures": [...], "errors": {...}}``.
+
+    ``ZENOH_RUNTIME`` is set for the run (:func:`stack.transport.use_single_worker_runtime`, as in the stack's
+    services, for this process and the benchmark's children) and restored afterwards."""
+    before = os.environ.get("ZENOH_RUNTIME")
+    try:
+        return _run(quick, samples, topics, log)
+    finally:
+        if before is None:
+            os.environ.pop("ZENOH_RUNTIME", None)
+        else:
+            os.environ["ZENOH_RUNTIME"] = before
+
+
+def _run(quick: bool, samples: int | None, topics, log) -> dict:
     pp = os.environ.get("PYTHONPATH", "")
     if str(ROOT) not in pp.split(os.pathsep):                   # children run `python -m stack...`
         os.environ["PYTHONPATH"] = str(ROOT) + (os.pathsep + pp if pp else "")

@@ -150,7 +150,9 @@ def test_deadman_stick_rate_and_single_zero_on_release(teleop):
             np.testing.assert_allclose(m.vel, want, atol=1e-9)
             assert "BTN_TL" in m.buttons
         stamps = np.array([m.stamp_ns for m in first], dtype=float)
-        median_dt = float(np.median(np.diff(stamps))) * 1e-9
+        # over two periods: a late tick followed by its catch-up (the loop publishes once more at once)
+        # averages out, a wrong rate (25 or 100 Hz, bursts) does not
+        median_dt = float(np.median((stamps[2:] - stamps[:-2]) / 2.0)) * 1e-9
         assert 0.5 / 50.0 < median_dt < 2.0 / 50.0, f"median interval {median_dt} s at 50 Hz"
         # turbo doubles the velocity
         pad.send(("BTN_TR", 1))

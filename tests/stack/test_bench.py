@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import pytest
 
@@ -49,7 +50,9 @@ def test_private_config_sets_event_mode_ports_and_run_dir(tmp_path):
 
 def test_quick_run_writes_every_figure(tmp_path, capsys):
     out = tmp_path / "bench.json"
+    before = os.environ.get("ZENOH_RUNTIME")
     rc = bench_run.main(["--quick", "--samples", "10", "--json", str(out)])
+    assert os.environ.get("ZENOH_RUNTIME") == before      # the run's zenoh runtime does not leak into this process
     printed = capsys.readouterr().out
     data = json.loads(out.read_text())
     assert rc == 0, data["errors"]
