@@ -22,9 +22,7 @@ the rest rescaled to [0, 1], then multiplied by ``[control.teleop].max_velocity`
 command is published in SI units, already scaled.
 
 Publishing: at ``[services.teleop].rate_hz`` while the dead-man is held, exactly one zero command on
-release (or on a device loss, or when the e-stop is engaged), nothing while released. The periodic
-commands may be dropped by a congested link (congestion control DROP: the next follows a period later);
-the zero is put with congestion control BLOCK, never dropped. While the e-stop
+release (or on a device loss, or when the e-stop is engaged), nothing while released. While the e-stop
 is engaged the velocity is forced to zero. Mode and e-stop buttons act on press whether or not the
 dead-man is held. After a (re)connection the dead-man must be pressed again: buttons held before are
 ignored, so a controller that comes back with the bumper stuck down never moves the robot.
@@ -422,8 +420,7 @@ def run(ctx, source: EventSource | None = None) -> None:
     def publish(active: bool) -> None:
         nonlocal sent_active
         vel = mapper.velocity() if active and not ctx.estop.is_set() else np.zeros_like(vmax)
-        # the periodic commands may be dropped (the next one follows a period later), the final zero not
-        cmd.put(vel=vel, buttons=mapper.buttons(), deadman=active, block=not active)
+        cmd.put(vel=vel, buttons=mapper.buttons(), deadman=active)
         ctx.count("commands")
         sent_active = active
 

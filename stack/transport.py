@@ -245,12 +245,9 @@ class Publisher:
         self.seq = Sequencer()
         self.last_payload: bytes | None = None
         self._matched = threading.Event()
-        self._session = session
-        self._encoding = zenoh.Encoding(MSGPACK).with_schema(schema.encoding)
-        self._express = bool(express)
         self._pub = session.declare_publisher(
             key,
-            encoding=self._encoding,
+            encoding=zenoh.Encoding(MSGPACK).with_schema(schema.encoding),
             congestion_control=zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK,
             priority=getattr(zenoh.Priority, priority) if priority else None,
             express=express,
@@ -262,18 +259,13 @@ class Publisher:
             if self._pub.matching_status.matching:
                 self._matched.set()
 
-    def put(self, *, stamp_ns: int | None = None, block: bool = False, **fields: Any) -> int:
+    def put(self, *, stamp_ns: int | None = None, **fields: Any) -> int:
         """Encode and publish one message; return its sequence number.
 
         Parameters
         ----------
         stamp_ns : int, optional
             Acquisition time, wall-clock ns; ``time.time_ns()`` when omitted.
-        block : bool
-            This message must not be dropped: congestion control BLOCK for it alone (``Session.put`` on
-            the same key, encoding and express flag, in the same order as this publisher's other messages),
-            e.g. the final zero velocity of a drop publisher. A full queue then makes the put wait, up to
-            zenoh's ``wait_before_close``.
         **fields
             Data fields of the schema.
 
@@ -293,13 +285,7 @@ class Publisher:
             self._too_large(payload)
         self.seq()
         self.last_payload = payload       # before the put: a get() right after the sample sees it
-        if block:
-            import zenoh
-
-            self._session.put(self.key, payload, encoding=self._encoding, express=self._express,
-                              congestion_control=zenoh.CongestionControl.BLOCK)
-        else:
-            self._pub.put(payload)
+        self._pub.put(payload)
         return seq
 
     def put_payload(self, payload: bytes):

@@ -238,23 +238,3 @@ def test_low_latency_across_hosts_is_refused(tmp_path):
     fixed = path.read_text().replace('low_latency = ["sim", "camera",', 'low_latency = ["sim",')
     path.write_text(fixed)
     assert "camera" not in low_latency_services(robot_mod.load(path))
-
-
-def test_blocking_put_shares_the_key_encoding_and_sequence():
-    """``put(block=True)`` (a message that must not be dropped) goes out like the publisher's own."""
-    got = []
-    ev = threading.Event()
-    cfg = transport.make_config(mode="peer", listen=[], connect=[], low_latency=True)
-    with transport.open_session(cfg) as s:
-        key = messages.teleop_cmd(ROBOT)
-        sub = s.declare_subscriber(key, lambda smp: (got.append(smp), ev.set() if len(got) >= 3 else None))
-        pub = transport.Publisher(s, key, messages.TELEOP_COMMAND, dims={"dof": 3}, express=True)
-        for active in (True, True, False):
-            pub.put(vel=[0.1 if active else 0.0, 0.0, 0.0], buttons=[], deadman=active, block=not active)
-        assert ev.wait(TIMEOUT_S)
-        msgs = [messages.decode(messages.TELEOP_COMMAND, smp.payload.to_bytes(), {"dof": 3}) for smp in got]
-        assert [m.seq for m in msgs] == [0, 1, 2]
-        assert [m.deadman for m in msgs] == [True, True, False]
-        assert len({str(smp.encoding) for smp in got}) == 1                # the same schema-tagged encoding
-        assert "TeleopCommand" in str(got[-1].encoding)
-        sub.undeclare()
