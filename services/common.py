@@ -39,11 +39,12 @@ from typing import Callable
 
 from stack import messages, transport
 from stack.clock import CpuLatencyRequest, SignalStop, set_timer_slack, try_realtime
+from stack.config import SERVICE_NAMES
 from stack.errors import ConfigError
 
 __all__ = ["ServiceContext", "service_main", "zenoh_config_for", "apply_realtime", "SERVICES"]
 
-SERVICES = ("sim", "camera", "imu", "control", "winch", "teleop")
+SERVICES = SERVICE_NAMES
 log = logging.getLogger("cdpr")
 
 

@@ -316,6 +316,10 @@ class InjectedSource(EventSource):
             # the path appears only once the socket listens (bind a temporary name, listen, rename): a
             # client that waits for the path never connects between the bind and the listen
             tmp = f"{self.path}.{os.getpid()}.tmp"
+            try:
+                os.unlink(tmp)                  # left by a killed process of the same pid
+            except FileNotFoundError:
+                pass
             s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             try:
                 s.bind(tmp)

@@ -26,7 +26,8 @@ from .errors import ConfigError
 
 __all__ = ["Field", "validate", "load_toml", "ROBOT_SCHEMA"]
 
-_SERVICE_NAMES = ("sim", "camera", "imu", "control", "winch", "teleop")
+SERVICE_NAMES = ("sim", "camera", "imu", "control", "winch", "teleop")
+"""The stack's services (each its own process); ``services.common.SERVICES``."""
 
 
 @dataclass(frozen=True)
@@ -382,8 +383,8 @@ ROBOT_SCHEMA: dict = {
         "low_latency": Field("list[str]", "services whose sessions use zenoh's low-latency transport (a link "
                              "uses it when both ends are listed; see stack.transport.make_config)",
                              required=False, default=[],
-                             check=lambda v: None if set(v) <= set(_SERVICE_NAMES) else
-                             "a list of service names among " + ", ".join(_SERVICE_NAMES)),
+                             check=lambda v: None if set(v) <= set(SERVICE_NAMES) else
+                             "a list of service names among " + ", ".join(SERVICE_NAMES)),
         "realtime": {
             "__optional__": True,
             "cpu_dma_latency_us": Field("int", "hold a PM QoS request (/dev/cpu_dma_latency) of this many us in "
@@ -391,7 +392,7 @@ ROBOT_SCHEMA: dict = {
                                         "write access to the device", required=False, min=0, max=1_000_000),
             "fifo_priority": Field("map[int]", "service -> SCHED_FIFO priority of its loop thread (and of the "
                                    "thread a frame or an event-mode tick runs on), where permitted", required=False, default={}, min=1, max=98,
-                                   choices=_SERVICE_NAMES + ("router",)),
+                                   choices=SERVICE_NAMES + ("router",)),
             "fifo_scope": Field("str", "loop: SCHED_FIFO for the service's loop thread only; process: for every "
                                 "thread of it, Zenoh's included (as systemd's CPUSchedulingPolicy)", required=False,
                                 default="loop", choices=("loop", "process")),

@@ -78,11 +78,13 @@ def limit_goal_step(prev, goal, max_speed: float, dt: float):
     if prev is None:
         return goal, False
     prev = np.asarray(prev, float)
-    if prev.shape != goal.shape or goal.ndim != 1:
-        d = np.clip(goal - prev, -max_speed * max(dt, 0.0), max_speed * max(dt, 0.0))  # broadcasting rules
+    step = max_speed * max(dt, 0.0)
+    if prev.shape != goal.shape or goal.ndim != 1 or not step >= 0.0:
+        # numpy's rules for other shapes (broadcasting, errors) and for a NaN or negative step (a NaN goal,
+        # which goal_cause refuses)
+        d = np.clip(goal - prev, -step, step)
         out = prev + d
         return out, bool(np.any(np.abs(out - goal) > 1e-12))
-    step = max_speed * max(dt, 0.0)
     out, clamped = [], False
     for g, p in zip(goal.tolist(), prev.tolist()):
         d = g - p
@@ -113,6 +115,8 @@ def goal_cause(goal, n: int) -> str | None:
 def pose_error_cause(e, limits: Limits, dim: int) -> str | None:
     """Tracking error too large: the law's model no longer matches the robot."""
     err = math.sqrt(sum(x * x for x in np.asarray(e, float)[:dim].tolist()))   # plain floats, per tick
+    if not math.isfinite(err):
+        return "non-finite pose error"
     if err > limits.max_pose_error:
         return f"pose error {1e3 * err:.0f} mm > {1e3 * limits.max_pose_error:.0f} mm"
     return None
@@ -170,8 +174,11 @@ def estimated_tensions(robot, X, l2) -> np.ndarray:
     l2 = np.asarray(l2, float)
     l1 = robot.cable_lengths(X)
     n = l1.shape[0]
-    if l2.shape != (n,):
-        return robot.k_s / l2 * (l1 - l2)          # numpy's broadcasting (and its errors) for other shapes
+    if l2.shape != (n,) or not all(l2.tolist()):
+        # numpy's broadcasting (and its errors) for other shapes; a zero free length gives inf or NaN (the
+        # estimate's check then holds) instead of a ZeroDivisionError
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return robot.k_s / l2 * (l1 - l2)
     return np.array([k / b * (a - b) for k, a, b in zip(_per_cable(robot.k_s, n), l1.tolist(), l2.tolist())])
 
 

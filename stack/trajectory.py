@@ -62,8 +62,12 @@ class Square:
 
     @property
     def corners(self) -> np.ndarray:
+        return np.array(self._corners())
+
+    def _corners(self) -> tuple[tuple[float, float], ...]:
+        """The square's corners relative to its centre, in the order visited, back to the first."""
         a = 0.5 * self.side_m
-        return np.array([[-a, -a], [a, -a], [a, a], [-a, a], [-a, -a]])
+        return ((-a, -a), (a, -a), (a, a), (-a, a), (-a, -a))
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(X*, X*_dot, X*_ddot) at time t (s).
@@ -77,8 +81,7 @@ class Square:
         tt = min(max(t - self.start_s, 0.0), 4.0 * T)
         k = min(int(tt // T), 3)
         s, ds, dds = min_jerk((tt - k * T) / T)
-        a = 0.5 * self.side_m
-        corners = ((-a, -a), (a, -a), (a, a), (-a, a), (-a, -a))
+        corners = self._corners()
         p0, p1 = corners[k], corners[k + 1]
         for i in (0, 1):
             d = p1[i] - p0[i]

@@ -44,8 +44,8 @@ MSGPACK = "application/msgpack"
 MAX_PAYLOAD_BYTES = 16 * 1024
 """Largest payload a :class:`Publisher` sends by default. Zenoh's low-latency transport carries a message
 in one batch and does not fragment: a larger one is dropped without an error on either side (measured
-with eclipse-zenoh 1.10: 30 KB arrive, 60 KB do not). Every schema of the stack but an inline FRAME
-image stays far below it (their strings, lists and maps are bounded)."""
+with eclipse-zenoh 1.10: 30 KB arrive, 60 KB do not). The largest message of the running stack is under
+0.5 KB (the control status); only an inline FRAME image comes near it."""
 
 LOW_LATENCY_OVERRIDES = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
 """Zenoh keys of the low-latency unicast transport (:func:`make_config` ``low_latency=True``)."""

@@ -52,7 +52,7 @@ def test_quick_run_writes_every_figure(tmp_path, capsys):
     out = tmp_path / "bench.json"
     before = os.environ.get("ZENOH_RUNTIME")
     rc = bench_run.main(["--quick", "--samples", "10", "--json", str(out)])
-    assert os.environ.get("ZENOH_RUNTIME") == before      # the run's zenoh runtime does not leak into this process
+    assert os.environ.get("ZENOH_RUNTIME") == before      # the run's setting is not left for later children
     printed = capsys.readouterr().out
     data = json.loads(out.read_text())
     assert rc == 0, data["errors"]

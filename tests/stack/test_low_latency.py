@@ -151,7 +151,12 @@ def test_low_latency_session_talks_to_both_kinds_of_peer(child_low_latency):
             assert [st for st, _ in echoes] == sorted(st for st, _ in echoes)
         finally:
             child.stdin.close()
-            child.wait(timeout=TIMEOUT_S)
+            try:
+                child.wait(timeout=TIMEOUT_S)
+            finally:
+                if child.poll() is None:
+                    child.kill()
+                    child.wait()
             back.close()
             pub.close()
 

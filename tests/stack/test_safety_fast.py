@@ -64,6 +64,13 @@ def test_limit_goal_step_matches_numpy(n):
         clamped_seen += clamped
         free_seen += not clamped
     assert clamped_seen > 100 and free_seen > 100      # both branches were exercised
+    for speed, dt in ((np.nan, 0.01), (0.1, np.nan), (-0.1, 0.01)):   # a bad step never lets a goal through
+        got, clamped = safety.limit_goal_step(np.ones(n), np.full(n, 2.0), speed, dt)
+        want, want_clamped = _step_oracle(np.ones(n), np.full(n, 2.0), speed, dt)
+        np.testing.assert_array_equal(got, want)
+        assert clamped is want_clamped
+        # refused (a NaN goal) or within one step of the previous goal: never the far goal itself
+        assert safety.goal_cause(got, n) is not None or np.all(np.abs(got - 1.0) <= 1e-3 + 1e-12)
     g, c = safety.limit_goal_step(None, [1.0, 2.0, 3.0], 0.1, 0.01)
     assert c is False and g.tolist() == [1.0, 2.0, 3.0]
 
@@ -115,7 +122,8 @@ def test_pose_error_cause_matches_numpy():
             assert got == want
         held += got is not None
     assert 100 < held < 1900
-    assert safety.pose_error_cause([np.nan, 0.0, 0.0], limits, 2) is None   # as numpy: NaN > limit is False
+    assert safety.pose_error_cause([np.nan, 0.0, 0.0], limits, 2) == "non-finite pose error"   # doubt holds
+    assert safety.pose_error_cause([np.inf, 0.0, 0.0], limits, 2) == "non-finite pose error"
 
 
 def test_estimated_tensions_match_numpy():
@@ -128,6 +136,11 @@ def test_estimated_tensions_match_numpy():
         np.testing.assert_array_equal(safety.estimated_tensions(r, X, l2), want)
     with pytest.raises(ValueError):                           # a wrong size is an error, as before
         safety.estimated_tensions(r, np.zeros(3), np.ones(4))
+    limits = safety.Limits.from_robot(r)
+    for zero in (0.0, -0.0):                                   # a zero free length: a hold, not an exception
+        tau = safety.estimated_tensions(r, np.zeros(3), np.array([1.0, zero, 1.0]))
+        assert not np.all(np.isfinite(tau))
+        assert safety.tension_estimate_cause(tau, [1.0, zero, 1.0], r, limits) == "non-finite tension estimate"
 
 
 def _square_oracle(sq, t):
