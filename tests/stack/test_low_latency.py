@@ -63,6 +63,47 @@ with transport.open_session(cfg) as s:
 """
 
 
+STALLED = r"""
+import sys, time, zenoh
+from stack import messages, transport
+role, ep, count = sys.argv[1], sys.argv[2], int(sys.argv[3])
+transport.use_single_worker_runtime()
+lease = {"transport/link/tx/lease": 1000, "transport/link/tx/keep_alive": 4}
+listen, connect = ([ep], []) if role == "pub" else ([], [ep])
+cfg = transport.make_config(mode="peer", listen=listen, connect=connect, low_latency=True, overrides=lease)
+key = messages.winch_goal("lltest")
+with transport.open_session(cfg) as s:
+    if role == "pub":
+        gone = []
+        def on(smp):
+            if smp.kind == zenoh.SampleKind.DELETE:
+                gone.append(time.monotonic())
+        tok_sub = s.liveliness().declare_subscriber("lltest/alive/**", on)
+        pub = transport.Publisher(s, key, messages.WINCH_GOAL, express=True)
+        print("ready", flush=True)
+        assert pub.wait_matched(30.0)
+        sys.stdin.readline()                           # the subscriber is stopped now
+        worst, t_next = 0.0, time.monotonic()
+        for k in range(count):
+            t_next += 1e-3
+            t0 = time.perf_counter()
+            pub.put(l2=[1.0, 1.0 + 1e-6 * k, 1.2], mode="position")
+            worst = max(worst, time.perf_counter() - t0)
+            delay = t_next - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        deadline = time.monotonic() + 20.0             # the token goes a lease after the stop, load or not
+        while not gone and time.monotonic() < deadline:
+            time.sleep(0.01)
+        print("done", pub.seq.count, "gone" if gone else "alive", f"{worst * 1e3:.2f}", flush=True)
+    else:
+        tok = s.liveliness().declare_token("lltest/alive/sub")
+        sub = transport.Latest(s, key, messages.WINCH_GOAL, direct=True)
+        print("ready", flush=True)
+        sys.stdin.readline()
+"""
+
+
 def _free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -189,6 +230,37 @@ def test_single_worker_low_latency_process_notices_a_lost_peer(how):
         if how == "stopped":
             assert peer.poll() is None                     # still there, only silent: the lease said so
         print(f"{how} peer's token gone after {t_gone - t0:.2f} s")
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
+                p.kill()
+            p.wait(timeout=TIMEOUT_S)
+
+
+def test_put_to_a_stopped_low_latency_peer_keeps_returning():
+    """A publisher at 1 kHz to a low-latency peer that stopped reading (SIGSTOP): every put returns (the
+    socket's buffers outlast the lease), and the peer's token goes when its 1 s lease expires. The longest
+    put is printed, not judged."""
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), ZENOH_RUNTIME=transport.SINGLE_WORKER_RUNTIME)
+    count = 3000                                       # 3 s of puts: three leases of the stopped peer
+    procs = []
+    try:
+        for role in ("pub", "sub"):
+            p = subprocess.Popen([sys.executable, "-c", STALLED, role, ep, str(count)], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, text=True, env=env)
+            procs.append(p)
+            assert p.stdout.readline().split() == ["ready"]
+        pub, sub = procs
+        sub.send_signal(signal.SIGSTOP)
+        pub.stdin.write("go\n")
+        pub.stdin.flush()
+        out = queue.Queue()
+        threading.Thread(target=lambda: out.put(pub.stdout.readline()), daemon=True).start()
+        words = out.get(timeout=TIMEOUT_S + 20.0 + count * 1e-3).split()
+        assert words[:3] == ["done", str(count), "gone"], words
+        print(f"longest put while the peer was stopped: {words[3]} ms")
     finally:
         for p in procs:
             if p.poll() is None:
