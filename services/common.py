@@ -82,16 +82,15 @@ def low_latency_services(robot) -> frozenset[str]:
     namespaces: control had not seen the camera's liveliness token go five leases later), so such a link
     must keep the queued transport.
 
+    The names themselves were checked when the robot description was loaded (``stack.config``).
+
     Raises
     ------
     ConfigError
-        The value is not a list of service names, or the listed services are on more than one host.
+        The listed services are on more than one host.
     """
     svc = robot.config.get("services") or {}
     names = svc.get("low_latency", [])
-    if not isinstance(names, list) or not all(isinstance(n, str) and n in SERVICES for n in names):
-        raise ConfigError(robot.source, "services.low_latency",
-                          f"a list of service names among {', '.join(sorted(SERVICES))}")
     eps = svc.get("endpoints") or {}
     hosts = {n: _endpoint_host(eps[n]) for n in names if n in eps}
     if len(set(hosts.values())) > 1:

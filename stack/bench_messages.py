@@ -145,17 +145,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"Pose ({len(payload)} B) encode {t_enc * 1e6:.2f} us, decode {t_dec * 1e6:.2f} us "
           f"(best of 5)")
 
-    runs = [
+    runs = [   # label, kind, count, period, express, shm, direct, low_latency
         ("small WinchGoal, 1 kHz, low-latency, direct", "small", args.small, 1e-3, True, True, True, True),
-        ("small WinchGoal, 1 kHz", "small", args.small, 1e-3, False, True, False),
-        ("small WinchGoal, 1 kHz, express", "small", args.small, 1e-3, True, True, False),
-        ("small WinchGoal, 1 kHz, direct callback", "small", args.small, 1e-3, False, True, True),
-        ("300 KB Frame, 100 Hz, shared memory", "large", args.large, 1e-2, False, True, False),
-        ("300 KB Frame, 100 Hz, plain TCP", "large", args.large, 1e-2, False, False, False),
-        ("300 KB Frame, 100 Hz, shm, direct callback", "large", args.large, 1e-2, False, True, True),
+        ("small WinchGoal, 1 kHz", "small", args.small, 1e-3, False, True, False, False),
+        ("small WinchGoal, 1 kHz, express", "small", args.small, 1e-3, True, True, False, False),
+        ("small WinchGoal, 1 kHz, direct callback", "small", args.small, 1e-3, False, True, True, False),
+        ("300 KB Frame, 100 Hz, shared memory", "large", args.large, 1e-2, False, True, False, False),
+        ("300 KB Frame, 100 Hz, plain TCP", "large", args.large, 1e-2, False, False, False, False),
+        ("300 KB Frame, 100 Hz, shm, direct callback", "large", args.large, 1e-2, False, True, True, False),
     ]
-    for label, kind, count, period, express, shm, direct, *ll in runs:
-        _report(label, _run(kind, count, period, express, shm, direct, bool(ll and ll[0])), count)
+    for label, kind, count, period, express, shm, direct, low_latency in runs:
+        _report(label, _run(kind, count, period, express, shm, direct, low_latency), count)
     return 0
 
 

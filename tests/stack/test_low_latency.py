@@ -3,6 +3,7 @@ low-latency and queued sessions in two processes, the single-worker runtime, the
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -102,6 +103,27 @@ with transport.open_session(cfg) as s:
         print("ready", flush=True)
         sys.stdin.readline()
 """
+
+
+@contextlib.contextmanager
+def _ready_children(script: str, roles: tuple[str, ...], *args: str):
+    """One child per role running ``script`` (``python -c script role *args``) on the single-worker runtime,
+    each having said "ready"; on exit each is resumed (if stopped), killed and reaped."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), ZENOH_RUNTIME=transport.SINGLE_WORKER_RUNTIME)
+    procs: list[subprocess.Popen] = []
+    try:
+        for role in roles:
+            p = subprocess.Popen([sys.executable, "-c", script, role, *args], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, text=True, env=env)
+            procs.append(p)
+            assert p.stdout.readline().split() == ["ready"]
+        yield procs
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
+                p.kill()
+            p.wait(timeout=TIMEOUT_S)
 
 
 def _free_port() -> int:
@@ -207,17 +229,8 @@ def test_single_worker_low_latency_process_notices_a_lost_peer(how):
     """One host: a process on one zenoh worker thread sees a stopped peer's token go within the lease
     (1 s here, as with zenoh's default runtime), a killed peer's at once."""
     ep = f"tcp/127.0.0.1:{_free_port()}"
-    env = dict(os.environ, PYTHONPATH=str(ROOT), ZENOH_RUNTIME=transport.SINGLE_WORKER_RUNTIME)
-    procs = []
     lines: "queue.Queue[tuple[float, str]]" = queue.Queue()
-    try:
-        for role in ("watcher", "peer"):
-            p = subprocess.Popen([sys.executable, "-c", WATCHER, role, ep], stdin=subprocess.PIPE,
-                                 stdout=subprocess.PIPE, text=True, env=env)
-            procs.append(p)
-            assert p.stdout.readline().split() == ["ready"]
-        watcher, peer = procs
-
+    with _ready_children(WATCHER, ("watcher", "peer"), ep) as (watcher, peer):
         def read():
             for line in watcher.stdout:
                 lines.put((time.monotonic(), line.strip()))
@@ -230,12 +243,6 @@ def test_single_worker_low_latency_process_notices_a_lost_peer(how):
         if how == "stopped":
             assert peer.poll() is None                     # still there, only silent: the lease said so
         print(f"{how} peer's token gone after {t_gone - t0:.2f} s")
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGCONT)
-                p.kill()
-            p.wait(timeout=TIMEOUT_S)
 
 
 def test_put_to_a_stopped_low_latency_peer_keeps_returning():
@@ -243,16 +250,8 @@ def test_put_to_a_stopped_low_latency_peer_keeps_returning():
     socket's buffers outlast the lease), and the peer's token goes when its 1 s lease expires. The longest
     put is printed, not judged."""
     ep = f"tcp/127.0.0.1:{_free_port()}"
-    env = dict(os.environ, PYTHONPATH=str(ROOT), ZENOH_RUNTIME=transport.SINGLE_WORKER_RUNTIME)
     count = 3000                                       # 3 s of puts: three leases of the stopped peer
-    procs = []
-    try:
-        for role in ("pub", "sub"):
-            p = subprocess.Popen([sys.executable, "-c", STALLED, role, ep, str(count)], stdin=subprocess.PIPE,
-                                 stdout=subprocess.PIPE, text=True, env=env)
-            procs.append(p)
-            assert p.stdout.readline().split() == ["ready"]
-        pub, sub = procs
+    with _ready_children(STALLED, ("pub", "sub"), ep, str(count)) as (pub, sub):
         sub.send_signal(signal.SIGSTOP)
         pub.stdin.write("go\n")
         pub.stdin.flush()
@@ -261,12 +260,6 @@ def test_put_to_a_stopped_low_latency_peer_keeps_returning():
         words = out.get(timeout=TIMEOUT_S + 20.0 + count * 1e-3).split()
         assert words[:3] == ["done", str(count), "gone"], words
         print(f"longest put while the peer was stopped: {words[3]} ms")
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGCONT)
-                p.kill()
-            p.wait(timeout=TIMEOUT_S)
 
 
 def test_services_plan_low_latency_for_listed_services_only(tmp_path):
