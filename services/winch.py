@@ -14,10 +14,16 @@ Each cycle, on absolute deadlines at ``[services.winch].rate_hz`` (`stack.clock.
    the goal written (absent while holding) and ``written_ns`` = when that goal's first write completed.
 
 With ``[services.winch].event_driven`` (for the control's event mode) a goal is written as soon as it
-arrives (its subscriber decodes on Zenoh's receiving thread, which wakes the loop), without waiting for
-the next deadline; the GroupSyncRead and the WINCH_STATE stay at ``rate_hz`` (a goal between two reads
-is only written, counted as ``goal_writes_between_reads``). The step limit is then a goal period's
-worth (the camera frame period) instead of a bus cycle's.
+arrives, without waiting for the next deadline: on Zenoh's receiving thread, which decoded it
+(``goal_writes_on_receipt``), when the service is following (no e-stop, fault, torque change or hold
+pending) and the loop is not on the bus; otherwise the loop, woken, decides and writes it as in step 1.
+Both take one lock around the bus and the goal state. The GroupSyncRead and the WINCH_STATE stay at
+``rate_hz`` on average (a goal between two reads is only written, counted as
+``goal_writes_between_reads``). A read that falls due leaves right behind the next goal: in the same
+write when the loop writes that goal (``reads_with_goal``), else as soon as the receiving thread has
+written it (``reads_after_goal``), or alone when no goal came within one and a half goal periods (at
+most half a bus period; ``reads_alone``). So a goal never waits on the bus behind a read sent just
+before it. The step limit is a goal period's worth (the camera frame period) instead of a bus cycle's.
 
 A failed bus cycle is retried on the next one; after `MAX_BUS_FAILURES` consecutive failures the
 service raises the e-stop.
@@ -66,6 +72,9 @@ PORT_WAIT_S = 30.0
 
 PORT_POLL_S = 0.1
 """Poll period while waiting for the port, s."""
+
+READ_EARLY_S = 1e-4
+"""A wait for the next goal that ends this close to its timeout counts as timed out, s."""
 
 MAX_BUS_FAILURES = 5
 """Consecutive failed bus cycles (each after its retries) that raise the e-stop."""
@@ -182,8 +191,55 @@ def run(ctx) -> None:
     if event_driven:
         cam = ctx.cfg.get("camera") or {}
         goal_period = min(period, 1.0 / float(cam.get("rate_hz", 1.0 / period)))
+    # how long a read that fell due waits for a goal to leave with (event-driven): one and a half goal
+    # periods, at most half a bus period
+    read_grace = min(1.5 * goal_period, 0.5 * period) if event_driven else 0.0
+    bus_lock = threading.Lock()         # the loop's cycle, or a goal written on its receiving thread
+    wake = threading.Event()            # event-driven: a goal (or a read) for the loop
+    g = _Shared()
+    bus = None
+
+    def on_goal(rec) -> None:
+        """Event-driven: write the goal on the thread that received it (zenoh's), when the loop is
+        following and not on the bus; anything else (a hold or torque goal, an e-stop, a fault, a stale
+        or repeated goal, a busy bus, a failed write) is left to the loop, woken for it. Never raises."""
+        if not g.fast or not bus_lock.acquire(blocking=False):
+            wake.set()
+            return
+        try:
+            msg = rec.msg
+            if (not g.fast or estop_seen.is_set() or ctx.estop.is_set() or msg.mode != "position"
+                    or msg.stamp_ns == g.held_stamp or abs(now_ns() - msg.stamp_ns) > timeout_ns):
+                wake.set()
+                return
+            held, held_stamp, cause = _gate(ctx, bus, msg, g.held, g.held_stamp, g.cause, v_max, goal_period,
+                                            timeout_ns * 1e-9)
+            g.held, g.held_stamp, g.cause = held, held_stamp, cause
+            if held != g.last_written:
+                try:
+                    bus.write_ticks(held)
+                except (BusError, DeviceFault, ValueError):
+                    ctx.count("goal_writes_failed_on_receipt")   # the loop writes it again, and counts
+                    wake.set()
+                    return
+                g.last_written = list(held)
+                ctx.count("goal_writes_between_reads")
+                ctx.count("goal_writes_on_receipt")
+                if held_stamp != g.written_stamp:
+                    g.written_stamp, g.written_ns = held_stamp, bus.last_write_ns
+            if time.monotonic() >= g.read_at:    # a read is due: the loop sends it right behind the goal
+                g.read_now = True
+                wake.set()
+        except Exception:                        # never into zenoh's thread: the loop takes over
+            ctx.count("goal_receipt_errors")
+            log.exception("writing a goal on receipt failed")
+            g.fast = False
+            wake.set()
+        finally:
+            bus_lock.release()
+
     goals = ctx.latest(messages.winch_goal(ctx.robot_name), messages.WINCH_GOAL, polled=not event_driven,
-                       direct=event_driven)
+                       direct=event_driven, on_message=on_goal if event_driven else None)
     state_pub = ctx.publisher(messages.winch_state(ctx.robot_name), messages.WINCH_STATE, express=True)
     estop_seen = threading.Event()
     ctx.on_estop(lambda reason: estop_seen.set())
@@ -211,137 +267,156 @@ def run(ctx) -> None:
         faulted: dict[int, int] = {}        # motor ID -> Hardware Error Status, latched until rebooted
         reboot_due = False
         rate = Rate(period)
-        n_goals = 0
         written_ns = None
         written_stamp = -1                  # the goal stamp behind written_ns
         last_written: list | None = None    # Goal Position ticks last written
-        last_read = -math.inf               # event-driven: the bus is read every period, goals written at once
+        read_at = -math.inf                 # event-driven: when the next read falls due (monotonic s)
+        g.held, g.held_stamp, g.cause = held, held_stamp, cause
         log.info("winch bus up on %s: ids %s, %.0f Hz%s, max goal step %.2f mm per goal period", port, w.ids,
                  cfg["rate_hz"], " and at each new goal" if event_driven else "",
                  1e3 * max_goal_step_m(v_max, goal_period))
         ctx.ready()
         while not ctx.stop.is_set():
-            t_cycle = time.monotonic()
-            ctx.watchdog()
-            # ---- choose the goal (no I/O) ----------------------------------------------------------
-            msg = goals.get()
-            now = now_ns()
-            fresh = msg is not None and abs(now - msg.stamp_ns) <= timeout_ns
-            if estop_seen.is_set() or ctx.estop.is_set():
-                estop_seen.clear()       # an engage-release pair between two cycles still holds once
-                if cause != "estop":
-                    # keep the goals last applied: the winches are holding the robot there, so no goal
-                    # steps (the present positions differ from them by the servo error under load)
-                    cause = "estop"
-                    ctx.count("estop_holds")
-                elif fresh:
-                    ctx.count("goal_refused_fault" if faulted else "goal_refused_estop")
-            elif faulted:
-                # the e-stop raised for the fault was released: the operator acknowledges it
-                reboot_due = True
-                if fresh:
-                    ctx.count("goal_refused_fault")
-            elif msg is None:
-                ctx.count("goal_missing")
-            elif not fresh:
-                ctx.count("goal_stale")
-            elif msg.mode == "hold":
-                ctx.count("goal_hold")
-            elif msg.mode == "torque_off":
-                want_torque = False
-            elif not torque:
-                want_torque, pending_hold = True, True   # torque back on where the cables are
-            elif msg.stamp_ns != held_stamp:
-                held, held_stamp, cause = _gate(ctx, bus, msg, held, held_stamp, cause, v_max, goal_period,
-                                                timeout_ns * 1e-9)
-            # ---- one bus cycle ---------------------------------------------------------------------
-            t0 = time.perf_counter()
-            fault = reading = None
-            try:
-                if reboot_due:
-                    reboot_due = False
-                    held = list(held)
-                    try:
-                        _reboot_motors(ctx, bus, faulted, held)
-                    except (BusError, DeviceFault) as exc:
-                        # never again by itself: the operator sees it and releases the e-stop to retry
-                        ctx.count("reboot_failures")
-                        log.error("reboot failed: %s", exc)
-                        ctx.raise_estop(f"motor {next(iter(faulted))}: reboot failed: {exc}")
-                    if not faulted:
-                        cause = "rebooted"
-                        ctx.state = "running"
-                    ctx.publish_status()
-                if pending_hold:
-                    held, held_stamp = list(_read_any(bus).ticks), None
-                    pending_hold = False
-                if want_torque != torque:
-                    bus.write_ticks(held)
-                    bus.set_torque(want_torque)
-                    torque = want_torque
-                    ctx.count("torque_on" if torque else "torque_off")
-                    log.warning("torque %s on request", "on" if torque else "off")
-                read_due = not event_driven or t_cycle - last_read >= 0.95 * period
-                sent_before = bus.last_write_ns
+            with bus_lock:                      # the goal's receiving thread writes only when free
+                held, held_stamp, cause = g.held, g.held_stamp, g.cause
+                last_written, written_stamp, written_ns = g.last_written, g.written_stamp, g.written_ns
+                t_cycle = time.monotonic()
+                ctx.watchdog()
+                # ---- choose the goal (no I/O) ----------------------------------------------------------
+                msg = goals.get()
+                now = now_ns()
+                fresh = msg is not None and abs(now - msg.stamp_ns) <= timeout_ns
+                if estop_seen.is_set() or ctx.estop.is_set():
+                    estop_seen.clear()       # an engage-release pair between two cycles still holds once
+                    if cause != "estop":
+                        # keep the goals last applied: the winches are holding the robot there, so no goal
+                        # steps (the present positions differ from them by the servo error under load)
+                        cause = "estop"
+                        ctx.count("estop_holds")
+                    elif fresh:
+                        ctx.count("goal_refused_fault" if faulted else "goal_refused_estop")
+                elif faulted:
+                    # the e-stop raised for the fault was released: the operator acknowledges it
+                    reboot_due = True
+                    if fresh:
+                        ctx.count("goal_refused_fault")
+                elif msg is None:
+                    ctx.count("goal_missing")
+                elif not fresh:
+                    ctx.count("goal_stale")
+                elif msg.mode == "hold":
+                    ctx.count("goal_hold")
+                elif msg.mode == "torque_off":
+                    want_torque = False
+                elif not torque:
+                    want_torque, pending_hold = True, True   # torque back on where the cables are
+                elif msg.stamp_ns != held_stamp:
+                    held, held_stamp, cause = _gate(ctx, bus, msg, held, held_stamp, cause, v_max, goal_period,
+                                                    timeout_ns * 1e-9)
+                # ---- one bus cycle ---------------------------------------------------------------------
+                t0 = time.perf_counter()
+                fault = reading = None
                 try:
-                    if read_due:
-                        # the goal and the read leave in one write (WinchBus.cycle_ticks): one USB transfer
-                        last_read = t_cycle
-                        reading = bus.cycle_ticks(held)
-                    elif held != last_written:      # event-driven: a new goal between two reads
+                    if reboot_due:
+                        reboot_due = False
+                        held = list(held)
+                        try:
+                            _reboot_motors(ctx, bus, faulted, held)
+                        except (BusError, DeviceFault) as exc:
+                            # never again by itself: the operator sees it and releases the e-stop to retry
+                            ctx.count("reboot_failures")
+                            log.error("reboot failed: %s", exc)
+                            ctx.raise_estop(f"motor {next(iter(faulted))}: reboot failed: {exc}")
+                        if not faulted:
+                            cause = "rebooted"
+                            ctx.state = "running"
+                        ctx.publish_status()
+                    if pending_hold:
+                        held, held_stamp = list(_read_any(bus).ticks), None
+                        pending_hold = False
+                    if want_torque != torque:
                         bus.write_ticks(held)
-                        ctx.count("goal_writes_between_reads")
-                finally:
-                    if bus.last_write_ns != sent_before:    # the goal left (even if the read after it failed)
-                        last_written = list(held)
-                        if held_stamp != written_stamp:
-                            written_stamp, written_ns = held_stamp, bus.last_write_ns
-            except MotorFault as exc:
-                reading, fault = exc.reading, exc
-            except BusError as exc:
-                failures += 1
-                ctx.count("bus_failures")
-                if failures & (failures - 1) == 0:
-                    log.warning("bus cycle failed (%d in a row): %s", failures, exc)
-                if failures >= MAX_BUS_FAILURES and not estop_raised:
-                    ctx.raise_estop(f"winch bus: {failures} failed cycles: {exc}")
-                    estop_raised = True
-            except DeviceFault as exc:
-                ctx.count("device_errors")
-                log.warning("device error: %s", exc)
-            stats.add(time.perf_counter() - t0)
-            if reading is not None:
-                failures, estop_raised = 0, False
-                new = {} if fault is None else {i: b for i, b in fault.errors.items() if faulted.get(i) != b}
-                if new:
-                    first = not faulted
-                    faulted.update(new)
-                    held_stamp, cause = None, "fault"    # keep ``held``: the goals last applied
-                    ctx.count("hw_faults")
-                    for i, b in new.items():
-                        ctx.counters[f"fault_id{i}"] = int(b)
-                    ctx.state = "degraded"
-                    text = "; ".join(f"motor {i}: hardware error 0x{b:02x} ({', '.join(decode_hardware_error(b))})"
-                                     for i, b in faulted.items())
-                    log.error("%s: holding all winches at their last goals%s", text,
-                              "" if first else " (one more motor)")
-                    ctx.raise_estop(f"{text}; all winches hold, release the e-stop to reboot")
-                    ctx.publish_status()
-                for i, bits in zip(w.ids, reading.error_bits):
-                    if bits:
-                        ctx.counters[f"hw_error_bits_id{i}"] = int(bits)
-                state_pub.put(stamp_ns=reading.stamp_ns, position_m=reading.l2,
-                              velocity_mps=reading.velocity_mps, current_A=reading.current_A,
-                              error_bits=[int(b) for b in reading.error_bits],
-                              torque=bool(torque and not any(reading.error_bits)),
-                              goal_stamp_ns=held_stamp, written_ns=written_ns)
-                ctx.count("cycles")
-                if ctx.counters["cycles"] % STATS_EVERY == 0:
-                    _update_counters(ctx, bus, stats, rate)
+                        bus.set_torque(want_torque)
+                        torque = want_torque
+                        ctx.count("torque_on" if torque else "torque_off")
+                        log.warning("torque %s on request", "on" if torque else "off")
+                    # event-driven: a read that fell due leaves with the next goal (one write), or alone once
+                    # read_grace has passed without one: a goal never waits behind a read sent without it
+                    read_due = not event_driven or (t_cycle >= read_at and (
+                        held != last_written or g.read_now or t_cycle >= read_at + read_grace - READ_EARLY_S))
+                    sent_before = bus.last_write_ns
+                    try:
+                        if read_due:
+                            # the goal and the read leave in one write (WinchBus.cycle_ticks): one USB transfer
+                            # the next read one period after this one was due (the mean rate stays rate_hz),
+                            # at least half a period from now
+                            read_at = max(read_at + period, t_cycle + 0.5 * period)
+                            g.read_now = False
+                            if event_driven:
+                                ctx.count("reads_with_goal" if held != last_written else
+                                          "reads_after_goal" if g.read_now else "reads_alone")
+                            reading = bus.cycle_ticks(held)
+                        elif held != last_written:      # event-driven: a new goal between two reads
+                            bus.write_ticks(held)
+                            ctx.count("goal_writes_between_reads")
+                    finally:
+                        if bus.last_write_ns != sent_before:    # the goal left (even if the read after it failed)
+                            last_written = list(held)
+                            if held_stamp != written_stamp:
+                                written_stamp, written_ns = held_stamp, bus.last_write_ns
+                except MotorFault as exc:
+                    reading, fault = exc.reading, exc
+                except BusError as exc:
+                    failures += 1
+                    ctx.count("bus_failures")
+                    if failures & (failures - 1) == 0:
+                        log.warning("bus cycle failed (%d in a row): %s", failures, exc)
+                    if failures >= MAX_BUS_FAILURES and not estop_raised:
+                        ctx.raise_estop(f"winch bus: {failures} failed cycles: {exc}")
+                        estop_raised = True
+                except DeviceFault as exc:
+                    ctx.count("device_errors")
+                    log.warning("device error: %s", exc)
+                stats.add(time.perf_counter() - t0)
+                if reading is not None:
+                    failures, estop_raised = 0, False
+                    new = {} if fault is None else {i: b for i, b in fault.errors.items() if faulted.get(i) != b}
+                    if new:
+                        first = not faulted
+                        faulted.update(new)
+                        held_stamp, cause = None, "fault"    # keep ``held``: the goals last applied
+                        ctx.count("hw_faults")
+                        for i, b in new.items():
+                            ctx.counters[f"fault_id{i}"] = int(b)
+                        ctx.state = "degraded"
+                        text = "; ".join(f"motor {i}: hardware error 0x{b:02x} ({', '.join(decode_hardware_error(b))})"
+                                         for i, b in faulted.items())
+                        log.error("%s: holding all winches at their last goals%s", text,
+                                  "" if first else " (one more motor)")
+                        ctx.raise_estop(f"{text}; all winches hold, release the e-stop to reboot")
+                        ctx.publish_status()
+                    for i, bits in zip(w.ids, reading.error_bits):
+                        if bits:
+                            ctx.counters[f"hw_error_bits_id{i}"] = int(bits)
+                    state_pub.put(stamp_ns=reading.stamp_ns, position_m=reading.l2,
+                                  velocity_mps=reading.velocity_mps, current_A=reading.current_A,
+                                  error_bits=[int(b) for b in reading.error_bits],
+                                  torque=bool(torque and not any(reading.error_bits)),
+                                  goal_stamp_ns=held_stamp, written_ns=written_ns)
+                    ctx.count("cycles")
+                    if ctx.counters["cycles"] % STATS_EVERY == 0:
+                        _update_counters(ctx, bus, stats, rate)
+                g.held, g.held_stamp, g.cause = held, held_stamp, cause
+                g.last_written, g.written_stamp, g.written_ns = last_written, written_stamp, written_ns
+                g.read_at = read_at
+                # a goal may be written on receipt only while following, with nothing else for the loop to do
+                g.fast = (event_driven and cause == "" and torque and want_torque and not pending_hold
+                          and not faulted and not reboot_due and failures == 0)
             if event_driven:
-                # the next write at the next goal, or at the next read (one period after the last) at the
-                # latest: a goal is written as soon as it arrives, the reading (and the state) stays at rate_hz
-                n_goals = goals.wait_received(n_goals, last_read + period - time.monotonic())
+                # woken by a goal left to the loop or a read due behind a goal written on receipt, else
+                # a read_grace after the next read fell due: the reading (and the state) stays at rate_hz
+                wake.wait(max(0.0, read_at + read_grace - time.monotonic()))
+                wake.clear()
             else:
                 rate.sleep(ctx.stop)
     finally:
@@ -352,6 +427,24 @@ def run(ctx) -> None:
             bus.close(on_exit)
         except Exception as e:          # the bus may be gone already (adapter unplugged, sim stopped)
             log.error("closing the bus (%s) failed: %s", on_exit, e)
+
+
+class _Shared:
+    """The loop's goal state, shared with the goal's receiving thread under the bus lock (event-driven)."""
+
+    __slots__ = ("held", "held_stamp", "cause", "last_written", "written_stamp", "written_ns", "read_at",
+                 "read_now", "fast")
+
+    def __init__(self):
+        self.held: list = []
+        self.held_stamp: int | None = None
+        self.cause = "start"
+        self.last_written: list | None = None
+        self.written_stamp = -1
+        self.written_ns: int | None = None
+        self.read_at = -math.inf
+        self.read_now = False
+        self.fast = False
 
 
 def _reboot_motors(ctx, bus, faulted: dict, held: list) -> None:
@@ -405,7 +498,9 @@ def _gate(ctx, bus, msg, held, held_stamp, cause, v_max, period, timeout_s):
         ctx.count("goal_invalid")
         ctx.log.warning("goal refused: %s", exc)
         return held, held_stamp, cause
-    step = float(np.max(np.abs(bus.ticks_to_l2(target) - bus.ticks_to_l2(held))))
+    # eq. (16) is linear with a unit direction: the length step is the largest tick step's
+    step = bus.m_per_tick * max(abs(a - b) for a, b in zip(target, held)) if len(held) == len(target) else \
+        float(np.max(np.abs(bus.ticks_to_l2(target) - bus.ticks_to_l2(held))))
     dt = None if held_stamp is None else (msg.stamp_ns - held_stamp) * 1e-9
     limit = max_goal_step_m(v_max, period, dt, timeout_s)
     if step > JUMP_FACTOR * limit:

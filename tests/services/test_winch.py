@@ -128,9 +128,17 @@ class Stack:
         return self.log_path.read_text()[-4000:] if self.log_path.exists() else ""
 
 
-@pytest.fixture(scope="module")
-def stack(tmp_path_factory):
-    with _winch_service(tmp_path_factory.mktemp("winch")) as s:
+EVENT_DRIVEN = {"rate_hz = 200.0\ngoal_timeout_ms = 50.0\n": "rate_hz = 200.0\ngoal_timeout_ms = 50.0\nevent_driven = true\n"}
+"""Config lines of the event-driven service: each goal written as it arrives, mostly on its receiving thread."""
+
+
+@pytest.fixture(scope="module", params=["polled", "event-driven"])
+def stack(request, tmp_path_factory):
+    """The service as shipped (goals polled at each bus cycle) and event-driven: every behaviour below
+    holds for both, the receiving thread's writes included."""
+    replace = EVENT_DRIVEN if request.param == "event-driven" else None
+    with _winch_service(tmp_path_factory.mktemp("winch"), replace) as s:
+        assert bool(s.robot.config["services"]["winch"].get("event_driven")) == (request.param == "event-driven")
         yield s
 
 
@@ -177,6 +185,8 @@ def test_state_follows_goals(stack):
     ticks = [stack.emulator.command("read", id=i, name="Goal_Position") for i in (1, 2, 3)]
     assert ticks == [round(d / M_PER_TICK) for d in delta]
     assert stack.wait_counter("goals_applied", 9) >= 10
+    if stack.robot.config["services"]["winch"].get("event_driven"):    # most on their receiving thread
+        assert stack.wait_counter("goal_writes_on_receipt", 5) > 5
 
 
 def test_holds_when_goals_stop(stack):
@@ -215,11 +225,13 @@ def test_estop_holds_and_release_lets_goals_in(stack):
     holds0 = stack.counter("estop_holds")
     stack.estop.put(source="test", reason="test e-stop", engaged=True)
     stack.wait_counter("estop_holds", holds0)
+    receipt0 = stack.counter("goal_writes_on_receipt")     # of a status sent after the e-stop's hold
     refused0 = stack.counter("goal_refused_estop")
     target = here + np.array([0.001, 0.001, -0.001])
     stack.wait_counter("goal_refused_estop", refused0 + 5, publish=target)
     msg = stack.states_after(5)
     np.testing.assert_allclose(msg.position_m, here, atol=M_PER_TICK)
+    assert stack.counter("goal_writes_on_receipt") == receipt0     # none written while engaged
     stack.estop.put(source="test", reason="release", engaged=False)
     np.testing.assert_allclose(stack.follow(target), target, atol=M_PER_TICK)
 
@@ -270,6 +282,7 @@ def test_event_driven_writes_each_goal_as_it_arrives(tmp_path):
         start = s.position()
         applied0 = s.counter("goals_applied")
         between0 = s.counter("goal_writes_between_reads")
+        receipt0 = s.counter("goal_writes_on_receipt")
         states = []
         sub = transport.Latest(s.session, messages.winch_state(s.robot.name), messages.WINCH_STATE,
                                dims={"n": 3}, on_message=lambda rec: states.append(rec.msg))
@@ -283,12 +296,14 @@ def test_event_driven_writes_each_goal_as_it_arrives(tmp_path):
                 time.sleep(0.02)
             applied = s.wait_counter("goals_applied", applied0 + 44)
             between = s.counter("goal_writes_between_reads") - between0
+            receipt = s.counter("goal_writes_on_receipt") - receipt0
         finally:
             sub.close()
         print(f"\nevent-driven winch: {applied - applied0} of {len(sent)} goals written, {between} of them "
-              f"between two reads; {len(states)} states (bus read at {cfg['rate_hz']:g} Hz)")
+              f"between two reads, {receipt} on receipt; {len(states)} states (bus read at {cfg['rate_hz']:g} Hz)")
         assert applied - applied0 >= 0.9 * len(sent), s.log()
         assert between >= 0.7 * len(sent)                   # most were written without a read
+        assert receipt >= 0.5 * len(sent)                   # on the thread that received them, at once
         assert len(states) < 0.5 * len(sent)                # the state stays at the bus rate
         ticks = [s.emulator.command("read", id=i, name="Goal_Position") for i in (1, 2, 3)]
         assert ticks == [round(d / M_PER_TICK) for d in 0.0002 * 49 * np.array([1, -1, 1])]  # the last goal
