@@ -248,7 +248,8 @@ def run(ctx) -> None:
         return WinchBus(port, int(cfg["baud"]), w.ids, pulses_per_rev=w.pulses_per_rev, radius_m=w.radius_m,
                         zero_l2_m=cfg["zero_l2_m"], direction=cfg["direction"], retries=int(cfg["retries"]),
                         velocity_p_gain=w.velocity_p_gain, velocity_i_gain=w.velocity_i_gain,
-                        position_p_gain=int(cfg["position_p_gain"]), bus_watchdog_s=BUS_WATCHDOG_S)
+                        position_p_gain=int(cfg["position_p_gain"]), bus_watchdog_s=BUS_WATCHDOG_S,
+                        fast_sync_read={"auto": None, "on": True, "off": False}[cfg["fast_sync_read"]])
 
     log.info("waiting for the winch bus on %s", port)
     bus = _wait_for_port(ctx, port, open_bus)
@@ -272,9 +273,10 @@ def run(ctx) -> None:
         last_written: list | None = None    # Goal Position ticks last written
         read_at = -math.inf                 # event-driven: when the next read falls due (monotonic s)
         g.held, g.held_stamp, g.cause = held, held_stamp, cause
-        log.info("winch bus up on %s: ids %s, %.0f Hz%s, max goal step %.2f mm per goal period", port, w.ids,
-                 cfg["rate_hz"], " and at each new goal" if event_driven else "",
-                 1e3 * max_goal_step_m(v_max, goal_period))
+        log.info("winch bus up on %s: ids %s, %.0f Hz%s, max goal step %.2f mm per goal period; Fast Sync Read "
+                 "%s", port, w.ids, cfg["rate_hz"], " and at each new goal" if event_driven else "",
+                 1e3 * max_goal_step_m(v_max, goal_period), bus.fast_sync_read_note)
+        ctx.counters["fast_sync_read"] = int(bus.fast_sync_read)
         ctx.ready()
         while not ctx.stop.is_set():
             with bus_lock:                      # the goal's receiving thread writes only when free

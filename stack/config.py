@@ -419,6 +419,9 @@ ROBOT_SCHEMA: dict = {
             "event_driven": Field("bool", "write each new goal on the bus as it arrives (with the control's "
                                   "event mode), and at the latest every 1/rate_hz", required=False, default=False),
             "on_exit": Field("str", "on shutdown keep torque on (hold) or turn it off", choices=("hold", "torque_off")),
+            "fast_sync_read": Field("str", "read the motors with Fast Sync Read (one status packet): auto (if a "
+                                    "probe at start-up answers), on (required), off", required=False,
+                                    default="auto", choices=("auto", "on", "off")),
             "retries": Field("int", "retries of a failed bus transaction", min=0, max=10),
             "position_p_gain": Field("int", "Position P Gain register (addr 84)", min=0, max=16383),
             "zero_l2_m": Field("array", "free length of each cable at encoder position 0", shape=("n",)),

@@ -197,12 +197,16 @@ class DeviceFaults:
     stall : bool
         The shaft is blocked: position frozen, velocity 0, current at Current Limit while
         torque is on and the goal is not reached.
+    no_fast_read : bool
+        A firmware without Fast Sync/Bulk Read: the device ignores those instructions (no reply,
+        as to any broadcast it does not answer).
     """
 
     no_reply: bool = False
     crc_corrupt_probability: float = 0.0
     error_status: int = 0
     stall: bool = False
+    no_fast_read: bool = False
 
 
 class XM430:

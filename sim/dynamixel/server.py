@@ -215,7 +215,8 @@ class DynamixelBus:
         blocks, first, corrupt = [], None, False
         for dxl_id, addr, length in reqs:
             d = by_id.get(dxl_id)
-            if d is None or not d.should_reply(p.FAST_SYNC_READ, True) or d.faults.no_reply:
+            if d is None or not d.should_reply(p.FAST_SYNC_READ, True) or d.faults.no_reply or \
+                    d.faults.no_fast_read:
                 break
             err, data = d.read_block(addr, length)
             data = (data + bytes(length))[:length]

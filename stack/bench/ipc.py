@@ -118,12 +118,14 @@ def messages(n: int) -> list[dict]:
     return figs
 
 
-def _winchbus_cycles(path: str, cycles: int) -> list[float]:
+def _winchbus_cycles(path: str, cycles: int, fast: bool | None = None) -> list[float]:
     import time
 
     from stack.devices.dynamixel import WinchBus
 
-    bus = WinchBus(path, BAUD, IDS, radius_m=0.03, zero_l2_m=[1.0] * 3, direction=[1.0] * 3)
+    bus = WinchBus(path, BAUD, IDS, radius_m=0.03, zero_l2_m=[1.0] * 3, direction=[1.0] * 3, fast_sync_read=fast)
+    if fast is None and not bus.fast_sync_read:
+        raise RuntimeError(f"the emulated motors should answer Fast Sync Read: {bus.fast_sync_read_note}")
     out = []
     try:
         base = np.array([1.0, 1.0, 1.0])
@@ -148,6 +150,7 @@ def winch(cycles: int) -> list[dict]:
     for wire in (False, True):
         with BusServerProcess(list(IDS), BAUD, return_delay_time=0, wire_time=wire) as srv:
             ours = _winchbus_cycles(srv.path, cycles)
+            plain = _winchbus_cycles(srv.path, cycles, fast=False)
             raw = dxl_bench._cycle_times(srv.path, BAUD, cycles, False)
             req = latency_request() if not wire else None
             if req is not None:
@@ -164,6 +167,14 @@ def winch(cycles: int) -> list[dict]:
             f"winch cycle, WinchBus GroupSyncWrite + GroupSyncRead of 3 motors, wire time {tag}, median",
             median(ours) * 1e6, "us", "bare dynamixel_sdk SyncWrite + SyncRead(Present Position) "
             "(sim.dynamixel.bench)", median(raw) * 1e6, "<= 200" if not wire else None,
-            f"{cycles} cycles at {BAUD} bit/s, emulator in its own process; p99 {p99(ours) * 1e6:.0f} us "
-            f"(baseline {p99(raw) * 1e6:.0f} us); WinchBus reads 10 bytes a motor, the baseline 4"))
+            f"{cycles} cycles at {BAUD} bit/s, emulator in its own process; the read as WinchBus opens by "
+            f"default: Fast Sync Read (one status packet), the emulated firmware having it; p99 "
+            f"{p99(ours) * 1e6:.0f} us (baseline {p99(raw) * 1e6:.0f} us); WinchBus reads 10 bytes a motor, "
+            f"the baseline 4"))
+        figs.append(figure(
+            f"winch.cycle_median_wire_{tag}_sync_read",
+            f"winch cycle as above with a plain Sync Read (a status packet per motor), wire time {tag}, median",
+            median(plain) * 1e6, "us", "the same cycle with Fast Sync Read", median(ours) * 1e6, None,
+            f"WinchBus(fast_sync_read=False), as with [services.winch] fast_sync_read = \"off\"; p99 "
+            f"{p99(plain) * 1e6:.0f} us"))
     return figs

@@ -56,6 +56,11 @@ _BLOCK_LEN = _F_POS.end - _F_CUR.address
 _ERRBIT_ALERT = 0x80
 """Alert bit of a status packet's ERR byte (a Hardware Error Status bit is set)."""
 _ERR_NUMBER_MASK = 0x7F
+FAST_PROBE_TOLERANCE = 64
+"""Pulses (about 3 mm of cable) by which the probing Fast Sync Read may differ from the Sync Read just
+before it (torque is off then: a loaded drum may turn a little); a misparsed reply is far off."""
+_FAST_HEAD = 8
+"""Bytes before the first block of a Fast Sync Read status packet: header, ID, LEN, INST."""
 _ERR_CRC = 3
 """Error number 3: the device received an instruction with a bad CRC (retryable)."""
 
@@ -243,6 +248,13 @@ class WinchBus:
     Gains and Position P Gain; Bus Watchdog (cleared, then set if ``bus_watchdog_s``); Goal Position
     = Present Position; torque on. The motors therefore hold where they are.
 
+    Reads: one GroupSyncRead of Present Current, Velocity and Position, answered by a status packet per
+    motor; or, with ``fast_sync_read``, the same request as a Fast Sync Read (instruction 0x8A of
+    Protocol 2.0; the SDK's ``GroupSyncRead.fastSyncReadTxPacket``), answered by ONE status packet with
+    a block ``ERR ID data CRC`` per motor (the e-Manual's Fast Sync Read; motor firmware must have it).
+    Fewer bytes and one packet to parse: measured on the emulator, a cycle is shorter (``cdpr bench``,
+    ``winch.*``). Per-motor errors stay visible: each block's ERR byte is read as a status packet's.
+
     Parameters
     ----------
     port : str
@@ -270,6 +282,10 @@ class WinchBus:
         Expected Model Number (1030 for the XM430-W210).
     torque_on : bool
         Turn torque on at the end of the initialisation.
+    fast_sync_read : bool or None
+        None (auto): probe a Fast Sync Read at the initialisation, after the first Sync Read, and use
+        it if every motor answered it with the same positions, else Sync Read (the reason in
+        `fast_sync_read_note`). True: the same probe, and `DeviceFault` if it fails. False: never.
 
     Raises
     ------
@@ -284,7 +300,8 @@ class WinchBus:
                  radius_m: float, zero_l2_m: Sequence[float], direction: Sequence[float],
                  retries: int = 2, velocity_p_gain: int | None = None, velocity_i_gain: int | None = None,
                  position_p_gain: int | None = None, bus_watchdog_s: float | None = None,
-                 model_number: int = xm430.MODEL_NUMBER, torque_on: bool = True):
+                 model_number: int = xm430.MODEL_NUMBER, torque_on: bool = True,
+                 fast_sync_read: bool | None = None):
         import dynamixel_sdk as sdk
 
         self._sdk = sdk
@@ -317,6 +334,9 @@ class WinchBus:
         self._errors = {i: 0 for i in self.ids}
         self._goal_ticks: dict[int, int] = {}
         self.last_write_ns: int | None = None     # wall ns the last Goal Position write left
+        self.fast_sync_read = False
+        """Whether `read` uses Fast Sync Read (decided at the initialisation, see the class docstring)."""
+        self.fast_sync_read_note = "off (not asked for)" if fast_sync_read is False else ""
         self.port_name = str(port)
         self._port = _waiting_port_handler(sdk, self.port_name)
         self._ph = sdk.PacketHandler(2.0)
@@ -336,7 +356,7 @@ class WinchBus:
         self._watchdog_s = bus_watchdog_s
         try:
             self._initialise(model_number, velocity_p_gain, velocity_i_gain, position_p_gain,
-                             bus_watchdog_s, torque_on)
+                             bus_watchdog_s, torque_on, fast_sync_read)
         except BaseException:
             self._port.closePort()
             raise
@@ -436,7 +456,7 @@ class WinchBus:
         return self._read(int(dxl_id), name)
 
     # ------------------------------------------------------------------ initialisation
-    def _initialise(self, model_number, vp, vi, pp, watchdog_s, torque_on) -> None:
+    def _initialise(self, model_number, vp, vi, pp, watchdog_s, torque_on, fast) -> None:
         for i in self.ids:
             def once(i=i):
                 model, result, error = self._ph.ping(self._port, i)
@@ -456,6 +476,8 @@ class WinchBus:
                 self._write_all(name, int(value))
         self._write_all("Bus_Watchdog", 0)  # also clears a fired watchdog
         reading = self.read()
+        if fast is not False:
+            self._probe_fast_sync_read(reading, required=fast is True)
         for i, t in zip(self.ids, reading.ticks):
             self._goal_ticks[i] = t
             self._writer.addParam(i, list(_F_GOAL.encode(t)))
@@ -580,6 +602,8 @@ class WinchBus:
 
         def once():
             stamp[0] = time.time_ns()
+            if self.fast_sync_read:
+                return self._fast_blocks()
             result = self._reader.txPacket()
             if result != sdk.COMM_SUCCESS:
                 return result, 0, None
@@ -620,6 +644,63 @@ class WinchBus:
         if faults:
             raise MotorFault(faults, reading)
         return reading
+
+    def _fast_blocks(self) -> tuple[int, int, list | None]:
+        """One Fast Sync Read of the block: (comm result, ERR byte, [(data, ERR) per motor] or None).
+
+        The reply is one status packet (ID 0xFE; its CRC checked by the SDK's ``rxPacket``) holding a
+        block ``ERR ID data CRC`` per motor in the order of the request; a block of another ID, or a
+        packet of another length, is a corrupt reply. The per-motor ERR bytes are kept: an alert bit
+        is read as in `read`, an error number fails the read as a plain Sync Read's status would.
+        """
+        sdk = self._sdk
+        result = self._reader.fastSyncReadTxPacket()
+        if result != sdk.COMM_SUCCESS:
+            return result, 0, None
+        pkt, result = self._ph.rxPacket(self._port, True)
+        if result != sdk.COMM_SUCCESS:
+            return result, 0, None
+        size = _BLOCK_LEN + 4
+        if len(pkt) != _FAST_HEAD + size * len(self.ids):
+            pkt = self._ph.removeStuffing(list(pkt))      # a device that stuffed its reply
+            if len(pkt) != _FAST_HEAD + size * len(self.ids):
+                return sdk.COMM_RX_CORRUPT, 0, None
+        blocks = []
+        off = _FAST_HEAD
+        for i in self.ids:
+            error = pkt[off]
+            if pkt[off + 1] != i:
+                return sdk.COMM_RX_CORRUPT, 0, None
+            if error & _ERR_NUMBER_MASK:
+                return sdk.COMM_SUCCESS, error, None
+            blocks.append((bytes(pkt[off + 2:off + 2 + _BLOCK_LEN]), error))
+            off += size
+        return sdk.COMM_SUCCESS, 0, blocks
+
+    def _probe_fast_sync_read(self, plain: WinchReading, required: bool) -> None:
+        """Use Fast Sync Read if one answers at once, for every motor, with the positions a Sync Read just
+        gave (within `FAST_PROBE_TOLERANCE`). ``required``: else `DeviceFault`."""
+        self.fast_sync_read = True
+        try:
+            result, error, blocks = self._fast_blocks()
+        except Exception as exc:            # the port's own errors: a plain read will tell
+            result, error, blocks = None, 0, None
+            why = f"{type(exc).__name__}: {exc}"
+        else:
+            why = (self._ph.getTxRxResult(result) if result != self._sdk.COMM_SUCCESS
+                   else self._ph.getRxPacketError(error) if error else "")
+        if blocks is not None:
+            pos = [_F_POS.decode(d[_F_POS.address - _BLOCK_START:]) for d, _ in blocks]
+            if all(abs(a - b) <= FAST_PROBE_TOLERANCE for a, b in zip(pos, plain.ticks)):
+                self.fast_sync_read_note = "on (answered at the initialisation)"
+                return
+            why = f"positions {pos} against {list(plain.ticks)} by Sync Read"
+        self.fast_sync_read = False
+        self._port.clearPort()
+        self.fast_sync_read_note = f"off: the probe at the initialisation failed ({why})"
+        if required:
+            raise DeviceFault(f"{self.port_name}: Fast Sync Read asked for but not answered ({why}); "
+                              "it needs motor firmware that has it")
 
     def _drain_replies(self, ids: Sequence[int]) -> None:
         """Consume the status packets still due from ``ids`` after a failed reply of a sync read.

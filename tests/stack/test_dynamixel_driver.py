@@ -48,9 +48,13 @@ def fresh(emulator):
     emulator.command("clear_faults")
 
 
-@pytest.fixture()
-def bus(fresh):
-    b = open_bus(fresh)
+@pytest.fixture(params=["fast", "plain"])
+def bus(request, fresh):
+    """The bus as opened by default (Fast Sync Read: the emulated firmware has it) and with Sync Read:
+    every test taking it holds for both reads."""
+    fast = request.param == "fast"
+    b = open_bus(fresh, **({} if fast else {"fast_sync_read": False}))
+    assert b.fast_sync_read is fast, b.fast_sync_read_note
     yield b
     fresh.command("clear_faults")
     b.close("torque_off")
@@ -190,3 +194,34 @@ def test_no_reply_is_a_bus_error_after_the_retries(bus, fresh):
     assert bus.counters.bus_errors == 1
     assert bus.counters.retries == 1
     assert bus.counters.timeouts == 2
+
+
+def test_fast_sync_read_is_one_status_packet_with_the_same_reading(bus, fresh):
+    goal = np.array(ZERO) + np.array([0.002, -0.001, 0.003])
+    sent = bus.write(goal)
+    for _ in range(200):                                  # the motors reach the goal
+        if list(bus.read().ticks) == sent:
+            break
+    before = fresh.command("counters")["replies"]
+    reading = bus.read()
+    replies = fresh.command("counters")["replies"] - before
+    assert replies == (1 if bus.fast_sync_read else len(IDS))
+    assert list(reading.ticks) == sent == [reg(fresh, i, "Present_Position") for i in IDS]
+    np.testing.assert_allclose(reading.l2, goal, atol=M_PER_TICK)
+    assert reading.error_bits == (0, 0, 0)
+
+
+def test_a_motor_without_fast_sync_read_makes_the_bus_use_sync_read(fresh):
+    fresh.command("set_fault", id=2, name="no_fast_read", value=True)   # an older firmware
+    b = open_bus(fresh)
+    try:
+        assert b.fast_sync_read is False
+        assert "probe at the initialisation failed" in b.fast_sync_read_note     # motor 1 alone: a cut packet
+        before = fresh.command("counters")["replies"]
+        reading = b.read()
+        assert fresh.command("counters")["replies"] - before == len(IDS)
+        assert list(reading.ticks) == [reg(fresh, i, "Present_Position") for i in IDS]
+    finally:
+        b.close("torque_off")
+    with pytest.raises(DeviceFault, match="Fast Sync Read asked for but not answered"):
+        open_bus(fresh, fast_sync_read=True)

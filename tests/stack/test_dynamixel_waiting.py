@@ -82,7 +82,7 @@ def test_a_failed_sync_read_does_not_leave_replies_for_the_next_request(emulator
 
     emulator.command("reset")
     bus = WinchBus(emulator.path, 1_000_000, IDS, radius_m=0.03, zero_l2_m=ZERO, direction=(1.0, -1.0, 1.0),
-                   retries=30)
+                   retries=30, fast_sync_read=False)      # a status packet per motor: the case at stake
     try:
         emulator.command("set_fault", name="crc_corrupt_probability", value=0.3)
         for k in range(100):
