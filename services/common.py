@@ -342,7 +342,9 @@ def apply_realtime(name: str, robot, stage: str, got: _Realtime | None = None) -
         granted = try_realtime(int(prio))
         if "SCHED_FIFO" in granted:
             got.fifo_priority = int(prio)
-            got.notes.append(f"SCHED_FIFO {prio} on " + ("every thread" if scope == "process" else "the loop thread"))
+            note = f"SCHED_FIFO {prio} on " + ("every thread" if scope == "process" else "the loop thread")
+            if note not in got.notes:      # once, whatever the number of threads given it (realtime_here)
+                got.notes.append(note)
         else:
             log.warning("%s: SCHED_FIFO %d not permitted: the loop runs SCHED_OTHER", name, prio)
     if stage == "process":

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -25,10 +27,40 @@ from stack.clock import SignalStop
 from .common import zenoh_config_for
 from .entry import command_main
 
-__all__ = ["Stack", "main", "add_arguments", "run_cli"]
+__all__ = ["Stack", "main", "add_arguments", "run_cli", "free_ports", "private_copy"]
 
 ORDER_SIM = ("sim", "router", "winch", "imu", "camera", "control")
 ORDER_HW = ("router", "winch", "imu", "camera", "control")
+
+
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct TCP ports free on 127.0.0.1 now (all bound at once, then released)."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            socks.append(s)
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def private_copy(config: str | Path, run_dir: str | Path) -> str:
+    """The text of the robot description ``config`` for a stack beside others on this host (CI, benchmarks):
+    every ``<name> = "tcp/127.0.0.1:<port>"`` endpoint and the ``router_endpoint`` on free loopback ports,
+    ``run_dir`` as given, and a relative ``zenoh_config`` made absolute (the copy lives elsewhere)."""
+    config = Path(config).resolve()
+    text = config.read_text()
+    names = re.findall(r'^(\w+) = "tcp/127\.0\.0\.1:\d+"', text, flags=re.M)
+    ports = free_ports(len(names) + 1)
+    for name, port in zip(names, ports):
+        text = re.sub(rf'^{name} = "tcp/127\.0\.0\.1:\d+"', f'{name} = "tcp/127.0.0.1:{port}"', text, flags=re.M)
+    text = re.sub(r'^router_endpoint = "[^"]*"', f'router_endpoint = "tcp/127.0.0.1:{ports[-1]}"', text, flags=re.M)
+    text = re.sub(r'^run_dir = "[^"]*"', f'run_dir = "{run_dir}"', text, flags=re.M)
+    return re.sub(r'^zenoh_config = "([^"/][^"]*)"', lambda m: f'zenoh_config = "{config.parent / m.group(1)}"',
+                  text, flags=re.M)
 
 
 def _shm_segments(pid: int) -> set[str]:

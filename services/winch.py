@@ -353,10 +353,10 @@ def run(ctx) -> None:
                             # the next read one period after this one was due (the mean rate stays rate_hz),
                             # at least half a period from now
                             read_at = max(read_at + period, t_cycle + 0.5 * period)
-                            g.read_now = False
                             if event_driven:
                                 ctx.count("reads_with_goal" if held != last_written else
                                           "reads_after_goal" if g.read_now else "reads_alone")
+                            g.read_now = False
                             reading = bus.cycle_ticks(held)
                         elif held != last_written:      # event-driven: a new goal between two reads
                             bus.write_ticks(held)
@@ -422,13 +422,16 @@ def run(ctx) -> None:
             else:
                 rate.sleep(ctx.stop)
     finally:
-        _update_counters(ctx, bus, stats, None)
-        log.info("exit (%s): %s", on_exit,
-                 {k: v for k, v in ctx.counters.items() if k.startswith(("cycle", "bus_", "goal"))})
-        try:
-            bus.close(on_exit)
-        except Exception as e:          # the bus may be gone already (adapter unplugged, sim stopped)
-            log.error("closing the bus (%s) failed: %s", on_exit, e)
+        # no goal is written on receipt from here on: the exit policy is the last thing on the bus
+        with bus_lock:
+            g.fast = False
+            _update_counters(ctx, bus, stats, None)
+            log.info("exit (%s): %s", on_exit,
+                     {k: v for k, v in ctx.counters.items() if k.startswith(("cycle", "bus_", "goal"))})
+            try:
+                bus.close(on_exit)
+            except Exception as e:          # the bus may be gone already (adapter unplugged, sim stopped)
+                log.error("closing the bus (%s) failed: %s", on_exit, e)
 
 
 class _Shared:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import bisect
 import os
 import re
-import socket
 import tempfile
 import threading
 import time
@@ -37,18 +36,6 @@ __all__ = ["private_config", "proc_tree", "cpu_seconds", "rss_bytes", "run_stack
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def _free_ports(n: int) -> list[int]:
-    socks = []
-    for _ in range(n):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
 
 
 REALTIME = {"cpu_dma_latency_us": 0, "fifo_scope": "process",
@@ -67,15 +54,9 @@ def _toml(v) -> str:
 def private_config(directory: Path, event_mode: bool, base: str = "pisaro2", realtime: dict | None = None) -> Path:
     """Copy of configs/<base>.toml with free ports, its own run dir, the given control event mode and,
     if given, a ``[services.realtime]`` table."""
-    text = (CONFIGS / f"{base}.toml").read_text()
-    names = re.findall(r'^(\w+) = "tcp/127\.0\.0\.1:\d+"', text, flags=re.M)
-    ports = _free_ports(len(names) + 1)
-    for name, port in zip(names, ports):
-        text = re.sub(rf'^{name} = "tcp/127\.0\.0\.1:\d+"', f'{name} = "tcp/127.0.0.1:{port}"', text, flags=re.M)
-    text = re.sub(r'^router_endpoint = "[^"]*"', f'router_endpoint = "tcp/127.0.0.1:{ports[-1]}"', text, flags=re.M)
-    text = re.sub(r'^run_dir = "[^"]*"', f'run_dir = "{directory / "run"}"', text, flags=re.M)
-    text = re.sub(r'^zenoh_config = "([^"/][^"]*)"', lambda m: f'zenoh_config = "{CONFIGS / m.group(1)}"', text,
-                  flags=re.M)
+    from services.launcher import private_copy
+
+    text = private_copy(CONFIGS / f"{base}.toml", directory / "run")
     text, n = re.subn(r"^event_mode = \w+", f"event_mode = {'true' if event_mode else 'false'}", text, flags=re.M)
     if n != 1:
         raise RuntimeError("configs/pisaro2.toml: no [services.control] event_mode line to substitute")

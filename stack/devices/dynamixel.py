@@ -173,6 +173,16 @@ def _waiting_port_handler(sdk, port_name: str):
             if self._tx is None:
                 self._tx = bytearray()
 
+        @property
+        def holding(self) -> bool:
+            """Whether instruction packets are being held back (`hold_writes` until the next read)."""
+            return self._tx is not None
+
+        def discard_held(self) -> bool:
+            """Stop holding writes back, dropping what is held; True if packets were held (never sent)."""
+            held, self._tx = self._tx is not None, None
+            return held
+
         def writePort(self, packet):
             if self._tx is not None:
                 self._tx += bytes(packet)
@@ -578,7 +588,7 @@ class WinchBus:
             return self._writer.txPacket(), 0, None
         self._transact("sync write Goal_Position", None, once)
         self._goal_ticks.update(zip(self.ids, ticks))
-        if self._port._tx is None:                        # not held back by cycle_ticks: it has left
+        if not self._port.holding:                        # not held back by cycle_ticks: it has left
             self.last_write_ns = time.time_ns()
 
     @property
@@ -657,13 +667,23 @@ class WinchBus:
         result = self._reader.fastSyncReadTxPacket()
         if result != sdk.COMM_SUCCESS:
             return result, 0, None
-        pkt, result = self._ph.rxPacket(self._port, True)
-        if result != sdk.COMM_SUCCESS:
-            return result, 0, None
+        for _ in range(len(self.ids) + 1):
+            pkt, result = self._ph.rxPacket(self._port, True)
+            if result != sdk.COMM_SUCCESS:
+                return result, 0, None
+            if pkt[4] == sdk.BROADCAST_ID:
+                break
+            # a motor's own status packet, late from an earlier request: skipped, as readRx skips
+            # another ID's (else every retry would read the reply of the one before)
+        else:
+            return sdk.COMM_RX_CORRUPT, 0, None
         size = _BLOCK_LEN + 4
-        if len(pkt) != _FAST_HEAD + size * len(self.ids):
-            pkt = self._ph.removeStuffing(list(pkt))      # a device that stuffed its reply
-            if len(pkt) != _FAST_HEAD + size * len(self.ids):
+        want = _FAST_HEAD + size * len(self.ids)
+        if len(pkt) != want:
+            # a device that stuffed its reply: the SDK's removeStuffing rewrites in place and updates LEN
+            pkt = self._ph.removeStuffing(list(pkt))
+            pkt = pkt[:(pkt[5] | (pkt[6] << 8)) + 7]
+            if len(pkt) != want:
                 return sdk.COMM_RX_CORRUPT, 0, None
         blocks = []
         off = _FAST_HEAD
@@ -671,8 +691,12 @@ class WinchBus:
             error = pkt[off]
             if pkt[off + 1] != i:
                 return sdk.COMM_RX_CORRUPT, 0, None
-            if error & _ERR_NUMBER_MASK:
-                return sdk.COMM_SUCCESS, error, None
+            number = error & _ERR_NUMBER_MASK
+            if number == _ERR_CRC:
+                return sdk.COMM_SUCCESS, error, None        # our request arrived damaged: retried
+            if number:
+                raise DeviceFault(f"motor {i}: fast sync read Present_Current..Present_Position: "
+                                  f"{self._ph.getRxPacketError(error)}")
             blocks.append((bytes(pkt[off + 2:off + 2 + _BLOCK_LEN]), error))
             off += size
         return sdk.COMM_SUCCESS, 0, blocks
@@ -681,14 +705,13 @@ class WinchBus:
         """Use Fast Sync Read if one answers at once, for every motor, with the positions a Sync Read just
         gave (within `FAST_PROBE_TOLERANCE`). ``required``: else `DeviceFault`."""
         self.fast_sync_read = True
+        blocks, why = None, ""
         try:
-            result, error, blocks = self._fast_blocks()
+            blocks = self._transact("fast sync read probe", None, self._fast_blocks)   # with the retries
+        except (BusError, DeviceFault) as exc:
+            why = str(exc)
         except Exception as exc:            # the port's own errors: a plain read will tell
-            result, error, blocks = None, 0, None
             why = f"{type(exc).__name__}: {exc}"
-        else:
-            why = (self._ph.getTxRxResult(result) if result != self._sdk.COMM_SUCCESS
-                   else self._ph.getRxPacketError(error) if error else "")
         if blocks is not None:
             pos = [_F_POS.decode(d[_F_POS.address - _BLOCK_START:]) for d, _ in blocks]
             if all(abs(a - b) <= FAST_PROBE_TOLERANCE for a, b in zip(pos, plain.ticks)):
@@ -752,8 +775,7 @@ class WinchBus:
         except (BusError, MotorFault) as exc:
             error = exc
         finally:
-            unsent = port._tx is not None   # nothing left the buffer (write_ticks refused the goal)
-            port._tx = None
+            unsent = port.discard_held()    # nothing left the buffer (write_ticks refused the goal)
             if unsent or port.tx_failed:
                 self._goal_ticks.clear()
                 self._goal_ticks.update(previous)

@@ -3,24 +3,13 @@
 from __future__ import annotations
 
 import re
-import socket
 import threading
 import time
 from pathlib import Path
 
+from services.launcher import private_copy
+
 from ..conftest import CONFIGS
-
-
-def free_ports(n: int) -> list[int]:
-    socks, ports = [], []
-    for _ in range(n):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
 
 
 LOADED_MACHINE_AGES = {
@@ -40,16 +29,7 @@ def private_config(tmp_path: Path, base: str = "pisaro2", replace: dict | None =
     ``replace`` maps regexes of whole lines to replacement lines (applied to the text); ``tolerant`` applies
     :data:`LOADED_MACHINE_AGES`.
     """
-    text = (CONFIGS / f"{base}.toml").read_text()
-    names = re.findall(r"^(\w+) = \"tcp/127\.0\.0\.1:\d+\"", text, flags=re.M)
-    ports = free_ports(len(names) + 1)
-    for name, port in zip(names, ports):
-        text = re.sub(rf'^{name} = "tcp/127\.0\.0\.1:\d+"', f'{name} = "tcp/127.0.0.1:{port}"', text, flags=re.M)
-    text = re.sub(r'^router_endpoint = "[^"]*"', f'router_endpoint = "tcp/127.0.0.1:{ports[-1]}"', text,
-                  flags=re.M)
-    run_dir = tmp_path / "run"
-    text = re.sub(r'^run_dir = "[^"]*"', f'run_dir = "{run_dir}"', text, flags=re.M)
-    text = text.replace('zenoh_config = "zenoh/one-host.json5"', f'zenoh_config = "{CONFIGS}/zenoh/one-host.json5"')
+    text = private_copy(CONFIGS / f"{base}.toml", tmp_path / "run")
     subs = dict(LOADED_MACHINE_AGES) if tolerant else {}
     subs.update(replace or {})
     for pattern, line in subs.items():

@@ -14,7 +14,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -24,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from services.launcher import free_ports
 
 ROOT = Path(__file__).resolve().parents[2]
 G = 9.80665
@@ -96,21 +97,10 @@ def _serve(sock_path: str) -> int:
 
 
 # -------------------------------------------------------------------------------------- fixtures
-def _free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
 def write_config(tmp: Path, velocity_source: str = "imu") -> Path:
     """Copy of configs/pisaro2.toml with free loopback ports, ``run_dir = tmp`` and absolute paths."""
     text = (ROOT / "configs" / "pisaro2.toml").read_text()
-    ports = iter(_free_ports(6))
+    ports = iter(free_ports(6))
     text = re.sub(r'^(sim|camera|imu|control|winch|teleop) = "tcp/127\.0\.0\.1:\d+"',
                   lambda m: f'{m.group(1)} = "tcp/127.0.0.1:{next(ports)}"', text, flags=re.M)
     text = re.sub(r'^run_dir = ".*"', f'run_dir = "{tmp}"', text, flags=re.M)

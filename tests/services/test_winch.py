@@ -11,15 +11,16 @@ import contextlib
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from services.launcher import free_ports
 from stack import messages, transport
 from stack.clock import now_ns
 
@@ -32,19 +33,6 @@ ROOT = Path(__file__).resolve().parents[2]
 SERVICES = ("sim", "camera", "imu", "control", "winch", "teleop")
 M_PER_TICK = 0.03 * 2 * np.pi / 4096
 WAIT_S = 30.0
-
-
-def free_ports(n: int) -> list[int]:
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket()
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def write_config(tmp: Path, run_dir: Path) -> Path:
@@ -264,10 +252,29 @@ def test_bus_failures_raise_the_estop_and_the_service_recovers(stack):
 
 
 def test_sigterm_exits_zero_and_leaves_torque_on(stack):
-    stack.proc.send_signal(signal.SIGTERM)
-    assert stack.proc.wait(5) == 0, stack.log()
+    """Goals keep coming while the service stops (the event-driven one writes them on their receiving
+    thread): the exit policy still applies, and nothing fails on the way out."""
+    here = stack.follow(stack.position())
+    stop = threading.Event()
+
+    def stream():
+        while not stop.is_set():
+            stack.send(here)
+            time.sleep(0.002)
+    sender = threading.Thread(target=stream, daemon=True)
+    sender.start()
+    try:
+        stack.wait_counter("goals_applied", stack.counter("goals_applied"), publish=here)
+        start = len(stack.log_path.read_text())
+        stack.proc.send_signal(signal.SIGTERM)
+        assert stack.proc.wait(5) == 0, stack.log()
+    finally:
+        stop.set()
+        sender.join(5)
     assert stack.emulator.command("read", id=1, name="Torque_Enable") == 1  # on_exit = "hold"
-    assert "exit (hold)" in stack.log()
+    log = stack.log_path.read_text()[start:]                             # what the stop wrote
+    assert "exit (hold)" in log
+    assert "failed" not in log and "Traceback" not in log, log
 
 
 def test_event_driven_writes_each_goal_as_it_arrives(tmp_path):

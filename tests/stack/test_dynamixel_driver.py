@@ -225,3 +225,50 @@ def test_a_motor_without_fast_sync_read_makes_the_bus_use_sync_read(fresh):
         b.close("torque_off")
     with pytest.raises(DeviceFault, match="Fast Sync Read asked for but not answered"):
         open_bus(fresh, fast_sync_read=True)
+
+
+def _parser(packets):
+    """A WinchBus whose Fast Sync Read gets ``packets`` from the SDK's ``rxPacket`` (the parsing alone)."""
+    import dynamixel_sdk as sdk
+
+    from stack.devices.dynamixel import WinchBus
+
+    b = WinchBus.__new__(WinchBus)
+    b._sdk, b.ids = sdk, IDS
+    b._ph = sdk.PacketHandler(2.0)
+    b._port = None
+    b._reader = type("Reader", (), {"fastSyncReadTxPacket": lambda self: sdk.COMM_SUCCESS})()
+    feed = iter(packets)
+    b._ph.rxPacket = lambda port, fast: (list(next(feed)), sdk.COMM_SUCCESS)
+    return b
+
+
+def _block(current, velocity, position) -> bytes:
+    f = {n: xm430.FIELDS[n] for n in ("Present_Current", "Present_Velocity", "Present_Position")}
+    return (xm430.to_unsigned(f["Present_Current"], current).to_bytes(2, "little")
+            + xm430.to_unsigned(f["Present_Velocity"], velocity).to_bytes(4, "little")
+            + xm430.to_unsigned(f["Present_Position"], position).to_bytes(4, "little"))
+
+
+def test_fast_sync_read_reply_parsing_unstuffs_and_skips_a_late_status_packet():
+    """A reply whose data holds FF FF FD arrives stuffed by a device that stuffs (the e-Manual's rule for
+    every status packet), and a motor's late status packet may precede it: both parse to the motors' data."""
+    from sim.dynamixel import protocol as p
+
+    data = {1: _block(-1, -3, 1000), 2: _block(5, 0, -131073), 3: _block(0, 7, 42)}   # FF FF FD in 1 and 2
+    plain = p.build_fast_status([(0, i, data[i]) for i in IDS])
+    body = plain[7:-2]
+    stuffed = p._frame(p.BROADCAST_ID, p.stuff(body))
+    assert len(stuffed) > len(plain)                            # there was something to stuff
+    late = p.build_status(2, 0, data[2])                        # motor 2 answering an earlier request
+    for packets in ([plain], [stuffed], [late, stuffed]):
+        result, error, blocks = _parser(packets)._fast_blocks()
+        assert (result, error) == (0, 0)
+        assert [d for d, _ in blocks] == [data[i] for i in IDS]
+    # a block of another ID is a corrupt reply, never positions
+    swapped = p.build_fast_status([(0, i, data[i]) for i in (1, 3, 2)])
+    import dynamixel_sdk as sdk
+    assert _parser([swapped])._fast_blocks() == (sdk.COMM_RX_CORRUPT, 0, None)
+    # an error number in one block names that motor
+    with pytest.raises(DeviceFault, match="motor 3"):
+        _parser([p.build_fast_status([(0, 1, data[1]), (0, 2, data[2]), (4, 3, data[3])])])._fast_blocks()
