@@ -407,7 +407,10 @@ def run(ctx: ServiceContext) -> None:
             last_event = ctl.events[-1] if ctl.events else ""
             ctx.log.warning("%s", last_event)
         if goal is not None:
-            goal_pub.put(l2=goal, mode=gmode, stamp_ns=now_w)
+            # provenance: the frame exposure behind a goal of a law that used the pose
+            source = int(p.stamp_ns) if (p is not None and gmode == "position"
+                                         and "pose" in ctl.required_inputs()) else None
+            goal_pub.put(l2=goal, mode=gmode, stamp_ns=now_w, source_ns=source)
             ctx.count("goals")
         step_s = time.monotonic() - t_start
         if t_start - last_status >= 0.05:

@@ -477,7 +477,33 @@ def cmd_echo(session, robot, args, stop) -> int:
     return 0 if shown else 1
 
 
-def _render_status(robot, statuses, control, alive, malformed) -> str:
+class SourceLatency:
+    """Measurement -> bus latencies from WinchState: ``written_ns - goal_source_ns``, one per goal written
+    (the frame exposure behind a goal to its Goal Position write), over the last ``window_s``."""
+
+    def __init__(self, window_s: float = 10.0):
+        self.window_ns = int(window_s * 1e9)
+        self._rows: deque = deque(maxlen=20000)   # (written_ns, latency_ns)
+        self._last_goal = None
+
+    def add(self, msg) -> None:
+        g, w, src = msg.goal_stamp_ns, msg.written_ns, msg.goal_source_ns
+        if g is None or w is None or src is None or g == self._last_goal:
+            return
+        self._last_goal = g
+        self._rows.append((int(w), int(w) - int(src)))
+
+    def text(self, now_ns: int) -> str:
+        lat = [d for w, d in self._rows if now_ns - w <= self.window_ns]
+        if not lat:
+            return "measurement -> bus: no goal with a source written"
+        a = np.asarray(lat, float) * 1e-6
+        return (f"measurement -> bus: median {np.median(a):.2f} ms  p99 {np.percentile(a, 99):.2f} ms  "
+                f"max {a.max():.2f} ms  ({len(a)} goals sampled by the winch state, last "
+                f"{self.window_ns * 1e-9:.0f} s)")
+
+
+def _render_status(robot, statuses, control, alive, malformed, latency: SourceLatency | None = None) -> str:
     from services.common import SERVICES
     now = time.time_ns()
     lines = [f"cdpr/{robot}  {time.strftime('%H:%M:%S')}  (malformed {malformed})",
@@ -502,6 +528,8 @@ def _render_status(robot, statuses, control, alive, malformed) -> str:
                      f"  late {1e3 * c.lateness_s:.2f} ms")
         if c.counters:
             lines.append("  " + " ".join(f"{k}={v}" for k, v in sorted(c.counters.items())))
+    if latency is not None:
+        lines.append(latency.text(now))
     return "\n".join(lines)
 
 
@@ -509,6 +537,8 @@ def cmd_status(session, robot, args, stop) -> int:
     from stack import transport
     statuses: dict[str, messages.Message] = {}
     control: list = [None]
+    latency = SourceLatency()
+    lock = threading.Lock()
 
     def on(key, payload, recv_ns, msg, encoding):
         if msg is None:
@@ -517,24 +547,32 @@ def cmd_status(session, robot, args, stop) -> int:
             control[0] = msg
         elif msg.schema is messages.SERVICE_STATUS:
             statuses[msg.service] = msg
+        elif msg.schema is messages.WINCH_STATE:
+            with lock:
+                latency.add(msg)
 
     intake = Intake(session, robot, messages.all_status(robot), on)
     ctl_intake = Intake(session, robot, messages.control_status(robot), on, messages.CONTROL_STATUS)
+    winch_intake = Intake(session, robot, messages.winch_state(robot), on, messages.WINCH_STATE)
+
+    def render():
+        with lock:
+            return _render_status(robot, dict(statuses), control[0], w.alive(),
+                                  intake.malformed + ctl_intake.malformed + winch_intake.malformed, latency)
     tty = sys.stdout.isatty()
     try:
         with transport.AliveWatcher(session, robot) as w:
             if args.once:
                 stop.wait(args.window)
-                print(_render_status(robot, dict(statuses), control[0], w.alive(),
-                                     intake.malformed + ctl_intake.malformed), flush=True)
+                print(render(), flush=True)
                 return 0
             while not stop.wait(1.0):
-                text = _render_status(robot, dict(statuses), control[0], w.alive(),
-                                      intake.malformed + ctl_intake.malformed)
+                text = render()
                 print(("\x1b[H\x1b[J" if tty else "") + text + ("" if tty else "\n"), flush=True)
     finally:
         intake.close()
         ctl_intake.close()
+        winch_intake.close()
     return 0
 
 

@@ -11,7 +11,9 @@ Each cycle, on absolute deadlines at ``[services.winch].rate_hz`` (`stack.clock.
 2. one bus cycle (`stack.devices.dynamixel.WinchBus.cycle_ticks`): GroupSyncWrite of the goal and
    GroupSyncRead of current, velocity and position, both instruction packets in one write to the port;
 3. publish `messages.WINCH_STATE` with ``stamp_ns`` = time of the read, ``goal_stamp_ns`` = the stamp of
-   the goal written (absent while holding) and ``written_ns`` = when that goal's first write completed.
+   the goal written (absent while holding), ``written_ns`` = when that goal's first write completed and
+   ``goal_source_ns`` = that goal's ``source_ns`` (the exposure of the frame it was computed from), so
+   ``written_ns - goal_source_ns`` is the stack's measurement -> bus latency (``cdpr monitor status``).
 
 With ``[services.winch].event_driven`` (for the control's event mode) a goal is written as soon as it
 arrives, without waiting for the next deadline: on Zenoh's receiving thread, which decoded it
@@ -214,6 +216,8 @@ def run(ctx) -> None:
                 return
             held, held_stamp, cause = _gate(ctx, bus, msg, g.held, g.held_stamp, g.cause, v_max, goal_period,
                                             timeout_ns * 1e-9)
+            if held_stamp == msg.stamp_ns:       # applied (or clamped towards): its provenance goes with it
+                g.held_source = msg.source_ns
             g.held, g.held_stamp, g.cause = held, held_stamp, cause
             if held != g.last_written:
                 try:
@@ -227,6 +231,7 @@ def run(ctx) -> None:
                 ctx.count("goal_writes_on_receipt")
                 if held_stamp != g.written_stamp:
                     g.written_stamp, g.written_ns = held_stamp, bus.last_write_ns
+                    g.written_source = g.held_source
             if time.monotonic() >= g.read_at:    # a read is due: the loop sends it right behind the goal
                 g.read_now = True
                 wake.set()
@@ -280,8 +285,9 @@ def run(ctx) -> None:
         ctx.ready()
         while not ctx.stop.is_set():
             with bus_lock:                      # the goal's receiving thread writes only when free
-                held, held_stamp, cause = g.held, g.held_stamp, g.cause
+                held, held_stamp, cause, held_source = g.held, g.held_stamp, g.cause, g.held_source
                 last_written, written_stamp, written_ns = g.last_written, g.written_stamp, g.written_ns
+                written_source = g.written_source
                 t_cycle = time.monotonic()
                 ctx.watchdog()
                 # ---- choose the goal (no I/O) ----------------------------------------------------------
@@ -315,6 +321,8 @@ def run(ctx) -> None:
                 elif msg.stamp_ns != held_stamp:
                     held, held_stamp, cause = _gate(ctx, bus, msg, held, held_stamp, cause, v_max, goal_period,
                                                     timeout_ns * 1e-9)
+                    if held_stamp == msg.stamp_ns:   # applied (or clamped towards): its provenance goes with it
+                        held_source = msg.source_ns
                 # ---- one bus cycle ---------------------------------------------------------------------
                 t0 = time.perf_counter()
                 fault = reading = None
@@ -334,7 +342,7 @@ def run(ctx) -> None:
                             ctx.state = "running"
                         ctx.publish_status()
                     if pending_hold:
-                        held, held_stamp = list(_read_any(bus).ticks), None
+                        held, held_stamp, held_source = list(_read_any(bus).ticks), None, None
                         pending_hold = False
                     if want_torque != torque:
                         bus.write_ticks(held)
@@ -366,6 +374,7 @@ def run(ctx) -> None:
                             last_written = list(held)
                             if held_stamp != written_stamp:
                                 written_stamp, written_ns = held_stamp, bus.last_write_ns
+                                written_source = held_source
                 except MotorFault as exc:
                     reading, fault = exc.reading, exc
                 except BusError as exc:
@@ -386,7 +395,7 @@ def run(ctx) -> None:
                     if new:
                         first = not faulted
                         faulted.update(new)
-                        held_stamp, cause = None, "fault"    # keep ``held``: the goals last applied
+                        held_stamp, held_source, cause = None, None, "fault"    # keep ``held``: the last goals
                         ctx.count("hw_faults")
                         for i, b in new.items():
                             ctx.counters[f"fault_id{i}"] = int(b)
@@ -404,13 +413,13 @@ def run(ctx) -> None:
                                   velocity_mps=reading.velocity_mps, current_A=reading.current_A,
                                   error_bits=[int(b) for b in reading.error_bits],
                                   torque=bool(torque and not any(reading.error_bits)),
-                                  goal_stamp_ns=held_stamp, written_ns=written_ns)
+                                  goal_stamp_ns=held_stamp, written_ns=written_ns, goal_source_ns=written_source)
                     ctx.count("cycles")
                     if ctx.counters["cycles"] % STATS_EVERY == 0:
                         _update_counters(ctx, bus, stats, rate)
-                g.held, g.held_stamp, g.cause = held, held_stamp, cause
+                g.held, g.held_stamp, g.cause, g.held_source = held, held_stamp, cause, held_source
                 g.last_written, g.written_stamp, g.written_ns = last_written, written_stamp, written_ns
-                g.read_at = read_at
+                g.written_source, g.read_at = written_source, read_at
                 # a goal may be written on receipt only while following, with nothing else for the loop to do
                 g.fast = (event_driven and cause == "" and torque and want_torque and not pending_hold
                           and not faulted and not reboot_due and failures == 0)
@@ -437,12 +446,14 @@ def run(ctx) -> None:
 class _Shared:
     """The loop's goal state, shared with the goal's receiving thread under the bus lock (event-driven)."""
 
-    __slots__ = ("held", "held_stamp", "cause", "last_written", "written_stamp", "written_ns", "read_at",
-                 "read_now", "fast")
+    __slots__ = ("held", "held_stamp", "held_source", "cause", "last_written", "written_stamp", "written_ns",
+                 "written_source", "read_at", "read_now", "fast")
 
     def __init__(self):
         self.held: list = []
         self.held_stamp: int | None = None
+        self.held_source: int | None = None      # source_ns of the goal behind ``held``
+        self.written_source: int | None = None   # source_ns of the goal behind ``written_ns``
         self.cause = "start"
         self.last_written: list | None = None
         self.written_stamp = -1

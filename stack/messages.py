@@ -210,6 +210,9 @@ VELOCITY = Schema("Velocity", 1, (
 WINCH_GOAL = Schema("WinchGoal", 1, (
     F("l2", "array", "n", bounds=(0.0, 100.0), unit="m", doc="goal cable lengths at the winches"),
     F("mode", "str", choices=("position", "hold", "torque_off"), doc="how the winch service applies it"),
+    F("source_ns", "int", required=False, **_STAMP,
+      doc="stamp_ns of the measurement the goal was computed from (the pose's frame exposure), absent when "
+          "the law used none"),
 ), doc="Cable length goal from control to the winch service.")
 
 WINCH_STATE = Schema("WinchState", 1, (
@@ -221,6 +224,8 @@ WINCH_STATE = Schema("WinchState", 1, (
     F("goal_stamp_ns", "int", required=False, **_STAMP,
       doc="stamp_ns of the WinchGoal written on the bus in this cycle (absent while holding)"),
     F("written_ns", "int", required=False, **_STAMP, doc="wall time the first write of goal_stamp_ns's goal completed"),
+    F("goal_source_ns", "int", required=False, **_STAMP,
+      doc="source_ns of that goal: written_ns - goal_source_ns is the measurement -> bus latency"),
 ), doc="Present state of the winches read from the Dynamixel bus.")
 
 CONTROL_STATUS = Schema("ControlStatus", 1, (

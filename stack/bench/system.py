@@ -14,8 +14,10 @@ then as shipped (control on its 100 Hz Rate, the winch service on its 200 Hz Rat
    not carry the frame it was computed from). Measured, per matched goal: exposure (Pose.stamp_ns, the
    frame's exposure) -> pose published (Pose.latency_s), pose published -> control tick start (the
    goal's stamp_ns), exposure -> goal received by a subscriber process (the bench), and exposure -> the
-   goal written on the bus (WinchState.goal_stamp_ns / written_ns: the winch service's own record of
-   when each goal's Goal Position write completed), the end-to-end figure.
+   goal written on the bus (WinchState ``written_ns - goal_source_ns``: the winch service's own record of
+   when each goal's Goal Position write completed, and the exposure behind the goal that the control put
+   in ``WinchGoal.source_ns``), the end-to-end figure. The winch state samples the goals (one per read,
+   200 Hz of 500).
 """
 
 from __future__ import annotations
@@ -142,26 +144,19 @@ class _Recorder:
 
     def written(self, rec):
         m = rec.msg
-        if m.goal_stamp_ns is not None and m.written_ns is not None:
+        if m.goal_stamp_ns is not None and m.written_ns is not None and m.goal_source_ns is not None:
             with self.lock:
-                self.items.append((int(m.goal_stamp_ns), int(m.written_ns)))
+                self.items.append((int(m.goal_stamp_ns), int(m.written_ns), int(m.goal_source_ns)))
 
 
-def _bus_latencies(poses, written, max_gap_ns: int) -> np.ndarray:
-    """Exposure -> Goal Position written on the bus (s), per goal the winch service wrote (its first
-    write of it), matched like :func:`_latencies` through the goal's stamp."""
-    poses = sorted(poses, key=lambda p: p[1])
-    pub = [p[1] for p in poses]
-    first: dict[int, int] = {}
-    for g_stamp, w_ns in written:
-        first.setdefault(g_stamp, w_ns)
-    out = []
-    for g_stamp, w_ns in first.items():
-        k = bisect.bisect_right(pub, g_stamp) - 1
-        if k < 0 or g_stamp - pub[k] > max_gap_ns or not poses[k][3]:
-            continue
-        out.append((w_ns - poses[k][0]) * 1e-9)
-    return np.array(out)
+def _bus_latencies(written) -> np.ndarray:
+    """Exposure -> Goal Position written on the bus (s), per goal the winch service wrote (its first write
+    of it): WinchState ``written_ns - goal_source_ns``, the stack's own provenance (the control puts the
+    exposure of the pose behind each goal in ``WinchGoal.source_ns``, the winch service passes it on)."""
+    first: dict[int, tuple[int, int]] = {}
+    for g_stamp, w_ns, src in written:
+        first.setdefault(g_stamp, (w_ns, src))
+    return np.array([(w - src) * 1e-9 for w, src in first.values()])
 
 
 def _latencies(poses, goals, max_gap_ns: int):
@@ -251,7 +246,7 @@ def _one_stack(cfg: Path, cpu_window_s: float, e2e_window_s: float, log) -> dict
     pubs = np.sort([p[1] for p in P])
     gap = float(np.median(np.diff(pubs))) if len(pubs) > 2 else 1e9 / cam_rate
     lat = _latencies(P, G, max_gap_ns=int(2 * max(gap, 1e9 / cam_rate)))
-    bus = _bus_latencies(P, Wr, max_gap_ns=int(2 * max(gap, 1e9 / cam_rate)))
+    bus = _bus_latencies(Wr)
     return {"usage": usage, "lat": lat, "bus": bus, "poses": len(P), "goals": len(G), "running": running,
             "position": sum(g[2] == "position" for g in G),
             "hold_cause": "" if last is None else last.hold_cause}
@@ -286,7 +281,8 @@ def run_stacks(cpu_window_s: float = 10.0, e2e_window_s: float = 5.0, log=print)
             "200 Hz Rate)")
     wnote = (f"event mode: control ticks on each pose, the winch service writes each goal as it arrives "
              f"([services.winch].event_driven); {len(ev['bus'])} goals written, baseline {len(po['bus'])}; "
-             "WinchState.written_ns minus the exposure stamp of the goal's pose")
+             "WinchState.written_ns - goal_source_ns: the exposure of the frame behind each goal, carried by "
+             "WinchGoal.source_ns and passed on by the winch service")
     figs.append(figure("e2e.exposure_to_bus_median", "exposure -> winch goal written on the bus, event mode, median",
                        median(ev["bus"] * 1e6), "us", base, median(po["bus"] * 1e6), "<= 1000", wnote))
     figs.append(figure("e2e.exposure_to_bus_p99", "exposure -> winch goal written on the bus, event mode, p99",

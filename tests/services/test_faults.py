@@ -109,15 +109,21 @@ class Rig:
         n, dims = self.name, {"n": self.robot.n_cables, "dof": self.robot.dof}
         self.goals, self.poses, self.status, self.wstate, self.health, self.alive_log, self.truth = (
             Log() for _ in range(7))
+        self.sources = Log()        # winch state: (stamp_ns, goal_source_ns, written_ns)
+        self.goal_sources = Log()   # winch goal: (recv_ns, stamp_ns, mode, source_ns)
         self.subs = [
             transport.Latest(s, M.winch_goal(n), M.WINCH_GOAL, dims=dims, on_message=lambda r: self.goals.append(
                 (r.recv_ns, int(r.msg.stamp_ns), np.array(r.msg.l2), r.msg.mode))),
+            transport.Latest(s, M.winch_goal(n), M.WINCH_GOAL, dims=dims, on_message=lambda r: self.goal_sources.append(
+                (r.recv_ns, int(r.msg.stamp_ns), r.msg.mode, r.msg.source_ns))),
             transport.Latest(s, M.pose(n), M.POSE, dims=dims, on_message=lambda r: self.poses.append(
                 (r.recv_ns, int(r.msg.stamp_ns), bool(r.msg.valid), r.msg.reason))),
             transport.Latest(s, M.control_status(n), M.CONTROL_STATUS, dims=dims, on_message=lambda r: self.status.append(
                 (r.recv_ns, r.msg.mode, bool(r.msg.armed), r.msg.hold_cause))),
             transport.Latest(s, M.winch_state(n), M.WINCH_STATE, dims=dims, on_message=lambda r: self.wstate.append(
                 (r.recv_ns, int(r.msg.stamp_ns), np.array(r.msg.position_m)))),
+            transport.Latest(s, M.winch_state(n), M.WINCH_STATE, dims=dims, on_message=lambda r: self.sources.append(
+                (int(r.msg.stamp_ns), r.msg.goal_source_ns, r.msg.written_ns))),
             transport.Latest(s, M.sim_truth(n), M.TRUTH, dims=dims, on_message=lambda r: self.truth.append(
                 (int(r.msg.stamp_ns), np.array(r.msg.X)))),
             transport.Latest(s, M.all_status(n), M.SERVICE_STATUS, on_message=lambda r: self.health.append(
@@ -432,6 +438,17 @@ def test_event_mode_ticks_on_each_pose_and_holds_when_the_frames_stop(tmp_path):
         # polled at 100 Hz the ratio would be 0.2
         assert len(poses) > 50 and 0.4 <= ratio <= 1.1, (len(goals), len(poses))
         assert len(late) <= 2
+        # provenance: a running law's goal names the exposure of the pose it was computed from, and the
+        # winch state the exposure behind the goal it wrote (written after that exposure)
+        # (a pose this test's own subscription missed is not in ``stamps``: 90 % of them must be)
+        stamps = {p[1] for p in r.poses.snapshot()}
+        fresh = 1e9 * r.robot.config["control"]["max_pose_age_ms"] * 1e-3
+        sourced = [g for g in r.goal_sources.snapshot() if t0 <= g[0] <= t1 and g[2] == "position"]
+        assert sourced and all(g[3] is not None and 0 <= g[1] - g[3] <= fresh for g in sourced), sourced[:3]
+        assert sum(g[3] in stamps for g in sourced) >= 0.9 * len(sourced)
+        states = [w for w in r.sources.snapshot() if t0 <= w[0] <= t1 and w[1] is not None]
+        assert states and all(0 < w[2] - w[1] <= fresh + 1e8 for w in states), states[:3]
+        assert sum(w[1] in stamps for w in states) >= 0.9 * len(states)
         r.start_dvs()                          # running again (a loaded machine may have held it meanwhile)
         t_fault = time.time_ns()
         r.set_fault("drop", reason="test")

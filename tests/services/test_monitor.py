@@ -132,6 +132,7 @@ def test_echo_once_field_and_status(stack):
     sim = next(line for line in lines if line.startswith("sim "))
     assert "yes" in sim and "running" in sim and "poses=" in sim
     assert any(line.startswith("control: mode hold") for line in lines)
+    assert any(line.startswith("measurement -> bus: median 1.50 ms  p99 1.50 ms") for line in lines), lines
 
 
 def _pose_seqs(records):
@@ -294,6 +295,7 @@ def publish(cfg_path: str) -> int:
         pose = transport.Publisher(session, messages.pose(r), messages.POSE, dims={"dof": 3})
         status = transport.Publisher(session, messages.status(r, "sim"), messages.SERVICE_STATUS)
         ctl = transport.Publisher(session, messages.control_status(r), messages.CONTROL_STATUS)
+        winch = transport.Publisher(session, messages.winch_state(r), messages.WINCH_STATE)
         print("ready", flush=True)
         rate = Rate(1.0 / RATE_HZ)
         i = 0
@@ -309,9 +311,13 @@ def publish(cfg_path: str) -> int:
                 status.put(service="sim", state="running", counters={"poses": i}, rejected=0)
                 ctl.put(mode="hold", armed=False, hold_cause="test", tensions=[10.0, 20.0, 30.0], clamps=0,
                         overruns=0, period_s=0.01, step_s=1e-4, lateness_s=0.0, counters={})
+                # a goal computed from a frame exposed 2 ms ago, written 0.5 ms ago: 1.5 ms to the bus
+                winch.put(position_m=[1.0] * 3, velocity_mps=[0.0] * 3, current_A=[0.0] * 3, error_bits=[0] * 3,
+                          torque=True, goal_stamp_ns=now - 1_000_000, written_ns=now - 500_000,
+                          goal_source_ns=now - 2_000_000, stamp_ns=now)
             if rate.sleep(stop) is None:
                 break
-        for p in (pose, status, ctl):
+        for p in (pose, status, ctl, winch):
             p.close()
     return 0
 
@@ -320,3 +326,22 @@ if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--publish":
         sys.exit(publish(sys.argv[2]))
     sys.exit(2)
+
+
+def test_source_latency_takes_one_sample_per_goal_written_with_a_source():
+    from types import SimpleNamespace as NS
+
+    from services.monitor import SourceLatency
+
+    lat = SourceLatency(window_s=10.0)
+    t = 1_000_000_000_000
+    assert lat.text(t).endswith("no goal with a source written")
+    for k, (goal, written, source) in enumerate([(1, t - 900, t - 2900), (1, t - 900, t - 2900),   # the same goal
+                                                 (2, t - 800, None),                               # no source
+                                                 (3, t - 700, t - 4700), (4, None, t - 100)]):     # not written
+        lat.add(NS(goal_stamp_ns=goal, written_ns=written, goal_source_ns=source))
+    # two goals: 2.0 us and 4.0 us, in ms
+    assert "median 0.00 ms" in lat.text(t) and "(2 goals" in lat.text(t)
+    lat.add(NS(goal_stamp_ns=5, written_ns=t, goal_source_ns=t - 3_000_000))
+    assert "max 3.00 ms" in lat.text(t) and "(3 goals" in lat.text(t)
+    assert "no goal" in lat.text(t + 11_000_000_000)        # all older than the window

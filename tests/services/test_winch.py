@@ -88,7 +88,9 @@ class Stack:
         raise AssertionError(f"counter {name} stayed <= {above}\n{self.log()}")
 
     def send(self, l2, mode="position"):
-        self.goal.put(stamp_ns=now_ns(), l2=[float(x) for x in l2], mode=mode)
+        """A goal stamped now, computed (as if) from a measurement taken ``SOURCE_AGE_NS`` before."""
+        stamp = now_ns()
+        self.goal.put(stamp_ns=stamp, l2=[float(x) for x in l2], mode=mode, source_ns=stamp - SOURCE_AGE_NS)
 
     def follow(self, goal, tol=0.5 * M_PER_TICK) -> np.ndarray:
         """Publish ``goal`` (fresh each time) until the state reaches it; return the position."""
@@ -118,6 +120,10 @@ class Stack:
 
 EVENT_DRIVEN = {"rate_hz = 200.0\ngoal_timeout_ms = 50.0\n": "rate_hz = 200.0\ngoal_timeout_ms = 50.0\nevent_driven = true\n"}
 """Config lines of the event-driven service: each goal written as it arrives, mostly on its receiving thread."""
+
+
+SOURCE_AGE_NS = 1_000_000
+"""How much older than a test goal its source measurement is said to be (``WinchGoal.source_ns``)."""
 
 
 @pytest.fixture(scope="module", params=["polled", "event-driven"])
@@ -173,6 +179,10 @@ def test_state_follows_goals(stack):
     ticks = [stack.emulator.command("read", id=i, name="Goal_Position") for i in (1, 2, 3)]
     assert ticks == [round(d / M_PER_TICK) for d in delta]
     assert stack.wait_counter("goals_applied", 9) >= 10
+    # the state names the goal written with its provenance: written_ns - goal_source_ns is measurement -> bus
+    msg = stack.states_after(2)
+    assert msg.goal_stamp_ns is not None and msg.goal_source_ns == msg.goal_stamp_ns - SOURCE_AGE_NS
+    assert msg.goal_source_ns < msg.written_ns <= msg.stamp_ns
     if stack.robot.config["services"]["winch"].get("event_driven"):    # most on their receiving thread
         assert stack.wait_counter("goal_writes_on_receipt", 5) > 5
 
