@@ -97,6 +97,9 @@ def test_bad_choice_and_nan(tmp_path):
     d = _base()
     d["control"]["dvs"]["Kvx"] = [10.0, float("nan"), 5.0]
     _expect_error(d, "control.dvs.Kvx", "finite", tmp_path)
+    d = _base()
+    d["services"]["winch"]["fast_sync_read"] = "maybe"
+    _expect_error(d, "services.winch.fast_sync_read", "one of", tmp_path)
 
 
 def test_tension_bounds_and_ids(tmp_path):
