@@ -9,15 +9,15 @@ then as shipped (control on its 100 Hz Rate, the winch service on its 200 Hz Rat
 1. after start-up (a pose and a goal seen, then 2 s), with control holding and no subscriber of the bench
    declared, CPU of each service process (and its child processes) over a window, from ``utime + stime``
    of ``/proc/<pid>/stat``, and its RSS (``VmRSS`` of ``/proc/<pid>/status``);
-2. control armed and running DVS on a small square; the bench subscribes to poses and winch goals and
-   matches each goal to the newest pose published before the goal's tick started (the goal message does
-   not carry the frame it was computed from). Measured, per matched goal: exposure (Pose.stamp_ns, the
-   frame's exposure) -> pose published (Pose.latency_s), pose published -> control tick start (the
-   goal's stamp_ns), exposure -> goal received by a subscriber process (the bench), and exposure -> the
-   goal written on the bus (WinchState ``written_ns - goal_source_ns``: the winch service's own record of
-   when each goal's Goal Position write completed, and the exposure behind the goal that the control put
-   in ``WinchGoal.source_ns``), the end-to-end figure. The winch state samples the goals (one per read,
-   200 Hz of 500).
+2. control armed and running DVS on a small square, then two windows of ``e2e_window_s``. In the first the
+   bench takes only the winch state (200 Hz): exposure -> the goal written on the bus, the end-to-end
+   figure, is the winch service's own record (WinchState ``written_ns - goal_source_ns``: when each goal's
+   Goal Position write completed, and the exposure behind the goal that the control put in
+   ``WinchGoal.source_ns``; the winch state samples the goals, one per read, 200 Hz of 500). In the second
+   it also takes the poses and the goals (1000 decodes a second, which would compete with the stack for
+   the two cores in the first) and matches each goal to the newest pose published before the goal's tick
+   started, for the breakdown: exposure (Pose.stamp_ns) -> pose published (Pose.latency_s), pose published
+   -> control tick start (the goal's stamp_ns), exposure -> goal received by a subscriber process.
 """
 
 from __future__ import annotations
@@ -203,33 +203,44 @@ def _one_stack(cfg: Path, cpu_window_s: float, e2e_window_s: float, log) -> dict
             time.sleep(2.0)                                  # settle after start-up
             usage = _cpu_rss(st.procs, cpu_window_s)
             poses, goals, wrote = _Recorder(), _Recorder(), _Recorder()
-            sp = transport.Latest(s, messages.pose(r.name), messages.POSE, dims=dims, on_message=poses.pose)
-            sg = transport.Latest(s, messages.winch_goal(r.name), messages.WINCH_GOAL, dims=dims,
-                                  on_message=goals.goal)
+            # the end-to-end window: the bench takes only the winch state (200 Hz), the stack's own record
+            # of each goal's provenance and write, so that it does not compete for the two cores with 1000
+            # decodes a second; the breakdown's window after it takes the poses and the goals as well
             sw = transport.Latest(s, messages.winch_state(r.name), messages.WINCH_STATE, dims=dims,
                                   on_message=wrote.written)
             status = transport.Latest(s, messages.control_status(r.name), messages.CONTROL_STATUS, dims=dims)
-            if sp.wait_new(timeout_s=30.0) is None:
+            probe = transport.Latest(s, messages.pose(r.name), messages.POSE, dims=dims)
+            seen = probe.wait_new(timeout_s=30.0) is not None
+            probe.close()
+            if not seen:
                 raise RuntimeError("no pose after the CPU window")
             cmd = transport.Publisher(s, messages.mode_cmd(r.name), messages.MODE_COMMAND)
             cmd.wait_matched(10.0)
             running = False
             for _ in range(3):                               # a loaded machine may make control hold at once
                 cmd.put(mode="", action="arm", args={})
-                cmd.put(mode="dvs", action="start", args={"side_m": 0.04, "speed_mps": 0.04, "settle_s": 0.3})
+                cmd.put(mode="dvs", action="start", args={"side_m": 0.04, "speed_mps": 0.02, "settle_s": 0.3})
                 t_end = time.monotonic() + 5.0
                 while not running and time.monotonic() < t_end:
                     got = status.wait_new(timeout_s=1.0)
                     running = got is not None and got.mode == "dvs"
                 if running:
                     break
-            with poses.lock, goals.lock, wrote.lock:
-                poses.items.clear()
-                goals.items.clear()
+            with wrote.lock:
                 wrote.items.clear()
             time.sleep(e2e_window_s)
-            with poses.lock, goals.lock, wrote.lock:
-                P, G, Wr = list(poses.items), list(goals.items), list(wrote.items)
+            with wrote.lock:
+                Wr = list(wrote.items)
+            sp = transport.Latest(s, messages.pose(r.name), messages.POSE, dims=dims, on_message=poses.pose)
+            sg = transport.Latest(s, messages.winch_goal(r.name), messages.WINCH_GOAL, dims=dims,
+                                  on_message=goals.goal)
+            sp.wait_new(timeout_s=5.0)
+            with poses.lock, goals.lock:
+                poses.items.clear()
+                goals.items.clear()
+            time.sleep(e2e_window_s)
+            with poses.lock, goals.lock:
+                P, G = list(poses.items), list(goals.items)
             last = status.get()
             cmd.put(mode="", action="hold", args={})
             for sub in (sp, sg, sw, status):
@@ -275,14 +286,16 @@ def run_stacks(cpu_window_s: float = 10.0, e2e_window_s: float = 5.0, log=print)
             return s + f", DVS did not start ({d['hold_cause'] or 'no cause given'})"
         return s + (f", DVS then held: {d['hold_cause']}" if d["hold_cause"] else ", DVS running")
 
-    note = (f"over {e2e_window_s:g} s; event mode: {state(ev)}; baseline: {state(po)}. Goal matched to the "
-            "newest pose published before its tick")
+    note = (f"over {e2e_window_s:g} s after the end-to-end window, the bench subscribed to poses and goals; "
+            f"event mode: {state(ev)}; baseline: {state(po)}. Goal matched to the newest pose published before "
+            "its tick")
     base = ("same stack with event_mode = false (control on its 100 Hz Rate, the winch service on its "
             "200 Hz Rate)")
     wnote = (f"event mode: control ticks on each pose, the winch service writes each goal as it arrives "
              f"([services.winch].event_driven); {len(ev['bus'])} goals written, baseline {len(po['bus'])}; "
              "WinchState.written_ns - goal_source_ns: the exposure of the frame behind each goal, carried by "
-             "WinchGoal.source_ns and passed on by the winch service")
+             f"WinchGoal.source_ns and passed on by the winch service; over {e2e_window_s:g} s with the bench "
+             "subscribed to the winch state only")
     figs.append(figure("e2e.exposure_to_bus_median", "exposure -> winch goal written on the bus, event mode, median",
                        median(ev["bus"] * 1e6), "us", base, median(po["bus"] * 1e6), "<= 1000", wnote))
     figs.append(figure("e2e.exposure_to_bus_p99", "exposure -> winch goal written on the bus, event mode, p99",
