@@ -493,8 +493,12 @@ class SourceLatency:
         self._last_goal = g
         self._rows.append((int(w), int(w) - int(src)))
 
+    def latencies_ns(self, now_ns: int | None = None) -> list[int]:
+        """The latencies (ns) of the goals written within the window before ``now_ns`` (all when None)."""
+        return [d for w, d in self._rows if now_ns is None or now_ns - w <= self.window_ns]
+
     def text(self, now_ns: int) -> str:
-        lat = [d for w, d in self._rows if now_ns - w <= self.window_ns]
+        lat = self.latencies_ns(now_ns)
         if not lat:
             return "measurement -> bus: no goal with a source written"
         a = np.asarray(lat, float) * 1e-6

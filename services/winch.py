@@ -214,10 +214,8 @@ def run(ctx) -> None:
                     or msg.stamp_ns == g.held_stamp or abs(now_ns() - msg.stamp_ns) > timeout_ns):
                 wake.set()
                 return
-            held, held_stamp, cause = _gate(ctx, bus, msg, g.held, g.held_stamp, g.cause, v_max, goal_period,
-                                            timeout_ns * 1e-9)
-            if held_stamp == msg.stamp_ns:       # applied (or clamped towards): its provenance goes with it
-                g.held_source = msg.source_ns
+            held, held_stamp, g.held_source, cause = _gate(ctx, bus, msg, g.held, g.held_stamp, g.held_source,
+                                                           g.cause, v_max, goal_period, timeout_ns * 1e-9)
             g.held, g.held_stamp, g.cause = held, held_stamp, cause
             if held != g.last_written:
                 try:
@@ -319,10 +317,8 @@ def run(ctx) -> None:
                 elif not torque:
                     want_torque, pending_hold = True, True   # torque back on where the cables are
                 elif msg.stamp_ns != held_stamp:
-                    held, held_stamp, cause = _gate(ctx, bus, msg, held, held_stamp, cause, v_max, goal_period,
-                                                    timeout_ns * 1e-9)
-                    if held_stamp == msg.stamp_ns:   # applied (or clamped towards): its provenance goes with it
-                        held_source = msg.source_ns
+                    held, held_stamp, held_source, cause = _gate(ctx, bus, msg, held, held_stamp, held_source,
+                                                                 cause, v_max, goal_period, timeout_ns * 1e-9)
                 # ---- one bus cycle ---------------------------------------------------------------------
                 t0 = time.perf_counter()
                 fault = reading = None
@@ -506,17 +502,19 @@ def _read_any(bus):
         return exc.reading
 
 
-def _gate(ctx, bus, msg, held, held_stamp, cause, v_max, period, timeout_s):
-    """Apply a fresh position goal if it is valid and within the step limit; else keep ``held``."""
+def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, v_max, period, timeout_s):
+    """Apply a fresh position goal if it is valid and within the step limit (clamped to it when a little
+    beyond): ``(ticks, stamp, source, cause)`` of the goal now held, its provenance going with it; else
+    those of ``held`` unchanged."""
     try:
         target = bus.l2_to_ticks(msg.l2)
     except ValueError as exc:
         ctx.count("goal_invalid")
         ctx.log.warning("goal refused: %s", exc)
-        return held, held_stamp, cause
-    # eq. (16) is linear with a unit direction: the length step is the largest tick step's
-    step = bus.m_per_tick * max(abs(a - b) for a, b in zip(target, held)) if len(held) == len(target) else \
-        float(np.max(np.abs(bus.ticks_to_l2(target) - bus.ticks_to_l2(held))))
+        return held, held_stamp, held_source, cause
+    # eq. (16) is linear with a unit direction: the length step is the largest tick step's (both one per
+    # motor: ``held`` comes from the bus, ``target`` from l2_to_ticks, which checks the shape)
+    step = bus.m_per_tick * max(abs(a - b) for a, b in zip(target, held))
     dt = None if held_stamp is None else (msg.stamp_ns - held_stamp) * 1e-9
     limit = max_goal_step_m(v_max, period, dt, timeout_s)
     if step > JUMP_FACTOR * limit:
@@ -526,7 +524,7 @@ def _gate(ctx, bus, msg, held, held_stamp, cause, v_max, period, timeout_s):
         if n & (n - 1) == 0:
             ctx.log.warning("goal refused (#%d): step %.1f mm > %.1f mm", n, 1e3 * step,
                             1e3 * JUMP_FACTOR * limit)
-        return held, held_stamp, cause
+        return held, held_stamp, held_source, cause
     if step > limit:
         # a little faster than the winches: move towards it at the limit (refusing it would leave
         # every later goal of a ramp further away, and the robot stuck)
@@ -534,9 +532,9 @@ def _gate(ctx, bus, msg, held, held_stamp, cause, v_max, period, timeout_s):
         held_l2 = bus.ticks_to_l2(held)
         l2 = held_l2 + (bus.ticks_to_l2(target) - held_l2) * (limit / step)
         ctx.count("goals_applied")
-        return bus.l2_to_ticks(l2), msg.stamp_ns, ""
+        return bus.l2_to_ticks(l2), msg.stamp_ns, msg.source_ns, ""
     ctx.count("goals_applied")
-    return target, msg.stamp_ns, ""
+    return target, msg.stamp_ns, msg.source_ns, ""
 
 
 def _update_counters(ctx, bus, stats, rate) -> None:

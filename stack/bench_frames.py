@@ -50,14 +50,15 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _config(listen: list[str], connect: list[str], shm: bool, mode: str = "tcp"):
+def _config(listen: list[str], connect: list[str], mode: str = "tcp"):
     """Both ends of the ring and notify modes on zenoh's low-latency transport, as the sim and the camera
-    service (``[services].low_latency``); tcp and zshm on the queued one (a frame does not fit one batch)."""
+    service (``[services].low_latency``); tcp and zshm on the queued one (a frame does not fit one batch),
+    zenoh's shared memory only for zshm."""
     from stack import transport
 
     return transport.make_config(None, mode="peer", listen=listen, connect=connect, multicast=False,
                                  low_latency=mode in ("ring", "notify"),
-                                 gossip=False, shared_memory=shm)
+                                 gossip=False, shared_memory=mode == "zshm")
 
 
 def _consumer(mode: str, endpoint: str, ring_name: str, n: int, timeout_s: float, ready, out) -> None:
@@ -100,7 +101,7 @@ def _consumer(mode: str, endpoint: str, ring_name: str, n: int, timeout_s: float
         if len(lat) >= n:
             done.set()
 
-    cfg = _config([], [endpoint], shm=(mode == "zshm"), mode=mode)
+    cfg = _config([], [endpoint], mode)
     with transport.open_session(cfg) as s:
         if mode in ("ring", "notify"):
             sub = transport.Latest(s, messages.sim_frame("bench"), messages.FRAME, on_message=on_frame,
@@ -130,7 +131,7 @@ def run_mode(mode: str, frames: int, rate_hz: float) -> dict:
     frame = np.random.default_rng(0).integers(0, 255, (H, W), dtype=np.uint8)
     ring = FrameRing.create(name, 4, H, W) if mode == "ring" else None
     try:
-        with transport.open_session(_config([endpoint], [], shm=(mode == "zshm"), mode=mode)) as s:
+        with transport.open_session(_config([endpoint], [], mode)) as s:
             proc.start()
             if not ready.wait(60):
                 raise RuntimeError("consumer did not start")

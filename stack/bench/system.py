@@ -142,22 +142,6 @@ class _Recorder:
         with self.lock:
             self.items.append((int(rec.msg.stamp_ns), rec.recv_ns, rec.msg.mode))
 
-    def written(self, rec):
-        m = rec.msg
-        if m.goal_stamp_ns is not None and m.written_ns is not None and m.goal_source_ns is not None:
-            with self.lock:
-                self.items.append((int(m.goal_stamp_ns), int(m.written_ns), int(m.goal_source_ns)))
-
-
-def _bus_latencies(written) -> np.ndarray:
-    """Exposure -> Goal Position written on the bus (s), per goal the winch service wrote (its first write
-    of it): WinchState ``written_ns - goal_source_ns``, the stack's own provenance (the control puts the
-    exposure of the pose behind each goal in ``WinchGoal.source_ns``, the winch service passes it on)."""
-    first: dict[int, tuple[int, int]] = {}
-    for g_stamp, w_ns, src in written:
-        first.setdefault(g_stamp, (w_ns, src))
-    return np.array([(w - src) * 1e-9 for w, src in first.values()])
-
 
 def _latencies(poses, goals, max_gap_ns: int):
     """Per matched goal (s): exposure->pose publish, pose publish->tick, exposure->goal received, tick->goal
@@ -202,12 +186,20 @@ def _one_stack(cfg: Path, cpu_window_s: float, e2e_window_s: float, log) -> dict
                 raise RuntimeError("no pose or winch goal from the stack")
             time.sleep(2.0)                                  # settle after start-up
             usage = _cpu_rss(st.procs, cpu_window_s)
-            poses, goals, wrote = _Recorder(), _Recorder(), _Recorder()
+            from services.monitor import SourceLatency
+
+            poses, goals = _Recorder(), _Recorder()
+            # the winch state's own record of each goal's exposure -> write, one per goal (as the monitor)
+            wrote, wrote_lock = SourceLatency(), threading.Lock()
+
+            def on_state(rec):
+                with wrote_lock:
+                    wrote.add(rec.msg)
             # the end-to-end window: the bench takes only the winch state (200 Hz), the stack's own record
             # of each goal's provenance and write, so that it does not compete for the two cores with 1000
             # decodes a second; the breakdown's window after it takes the poses and the goals as well
             sw = transport.Latest(s, messages.winch_state(r.name), messages.WINCH_STATE, dims=dims,
-                                  on_message=wrote.written)
+                                  on_message=on_state)
             status = transport.Latest(s, messages.control_status(r.name), messages.CONTROL_STATUS, dims=dims)
             probe = transport.Latest(s, messages.pose(r.name), messages.POSE, dims=dims)
             seen = probe.wait_new(timeout_s=30.0) is not None
@@ -226,11 +218,11 @@ def _one_stack(cfg: Path, cpu_window_s: float, e2e_window_s: float, log) -> dict
                     running = got is not None and got.mode == "dvs"
                 if running:
                     break
-            with wrote.lock:
-                wrote.items.clear()
+            with wrote_lock:
+                wrote = SourceLatency()
             time.sleep(e2e_window_s)
-            with wrote.lock:
-                Wr = list(wrote.items)
+            with wrote_lock:
+                Wr = wrote.latencies_ns()
             sp = transport.Latest(s, messages.pose(r.name), messages.POSE, dims=dims, on_message=poses.pose)
             sg = transport.Latest(s, messages.winch_goal(r.name), messages.WINCH_GOAL, dims=dims,
                                   on_message=goals.goal)
@@ -257,7 +249,7 @@ def _one_stack(cfg: Path, cpu_window_s: float, e2e_window_s: float, log) -> dict
     pubs = np.sort([p[1] for p in P])
     gap = float(np.median(np.diff(pubs))) if len(pubs) > 2 else 1e9 / cam_rate
     lat = _latencies(P, G, max_gap_ns=int(2 * max(gap, 1e9 / cam_rate)))
-    bus = _bus_latencies(Wr)
+    bus = np.array(Wr) * 1e-9        # exposure -> Goal Position written (s): written_ns - goal_source_ns
     return {"usage": usage, "lat": lat, "bus": bus, "poses": len(P), "goals": len(G), "running": running,
             "position": sum(g[2] == "position" for g in G),
             "hold_cause": "" if last is None else last.hold_cause}

@@ -704,7 +704,6 @@ class WinchBus:
     def _probe_fast_sync_read(self, plain: WinchReading, required: bool) -> None:
         """Use Fast Sync Read if one answers at once, for every motor, with the positions a Sync Read just
         gave (within `FAST_PROBE_TOLERANCE`). ``required``: else `DeviceFault`."""
-        self.fast_sync_read = True
         blocks, why = None, ""
         try:
             blocks = self._transact("fast sync read probe", None, self._fast_blocks)   # with the retries
@@ -715,10 +714,9 @@ class WinchBus:
         if blocks is not None:
             pos = [_F_POS.decode(d[_F_POS.address - _BLOCK_START:]) for d, _ in blocks]
             if all(abs(a - b) <= FAST_PROBE_TOLERANCE for a, b in zip(pos, plain.ticks)):
-                self.fast_sync_read_note = "on (answered at the initialisation)"
+                self.fast_sync_read, self.fast_sync_read_note = True, "on (answered at the initialisation)"
                 return
             why = f"positions {pos} against {list(plain.ticks)} by Sync Read"
-        self.fast_sync_read = False
         self._port.clearPort()
         self.fast_sync_read_note = f"off: the probe at the initialisation failed ({why})"
         if required:

@@ -9,7 +9,6 @@ import os
 import queue
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +21,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from services.launcher import free_ports, private_copy  # noqa: E402
 from stack import messages, robot as robot_mod, transport  # noqa: E402
 from stack.errors import ConfigError, MessageError  # noqa: E402
 
@@ -48,7 +48,6 @@ WATCHER = r"""
 import sys, threading, time, zenoh
 from stack import transport
 role, ep = sys.argv[1], sys.argv[2]
-transport.use_single_worker_runtime()
 lease = {"transport/link/tx/lease": 1000, "transport/link/tx/keep_alive": 4}
 listen, connect = ([ep], []) if role == "watcher" else ([], [ep])
 cfg = transport.make_config(mode="peer", listen=listen, connect=connect, low_latency=True, overrides=lease)
@@ -68,7 +67,6 @@ STALLED = r"""
 import sys, time, zenoh
 from stack import messages, transport
 role, ep, count = sys.argv[1], sys.argv[2], int(sys.argv[3])
-transport.use_single_worker_runtime()
 lease = {"transport/link/tx/lease": 1000, "transport/link/tx/keep_alive": 4}
 listen, connect = ([ep], []) if role == "pub" else ([], [ep])
 cfg = transport.make_config(mode="peer", listen=listen, connect=connect, low_latency=True, overrides=lease)
@@ -126,12 +124,6 @@ def _ready_children(script: str, roles: tuple[str, ...], *args: str):
             p.wait(timeout=TIMEOUT_S)
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def test_make_config_low_latency_keys():
     on = transport.make_config(low_latency=True)
     off = transport.make_config()
@@ -180,7 +172,7 @@ def test_publisher_refuses_a_payload_over_its_limit():
 def test_low_latency_session_talks_to_both_kinds_of_peer(child_low_latency):
     """A low-latency service and a peer on either transport (a tool keeps the queued one) exchange
     messages both ways; the child answers each goal on zenoh's receiving thread."""
-    port = _free_port()
+    port = free_ports(1)[0]
     cfg = transport.make_config(mode="peer", listen=[f"tcp/127.0.0.1:{port}"], connect=[], low_latency=True)
     echoes: list[tuple[int, tuple]] = []
     enough = threading.Event()
@@ -228,7 +220,7 @@ def test_low_latency_session_talks_to_both_kinds_of_peer(child_low_latency):
 def test_single_worker_low_latency_process_notices_a_lost_peer(how):
     """One host: a process on one zenoh worker thread sees a stopped peer's token go within the lease
     (1 s here, as with zenoh's default runtime), a killed peer's at once."""
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     lines: "queue.Queue[tuple[float, str]]" = queue.Queue()
     with _ready_children(WATCHER, ("watcher", "peer"), ep) as (watcher, peer):
         def read():
@@ -249,7 +241,7 @@ def test_put_to_a_stopped_low_latency_peer_keeps_returning():
     """A publisher at 1 kHz to a low-latency peer that stopped reading (SIGSTOP): every put returns (the
     socket's buffers outlast the lease), and the peer's token goes when its 1 s lease expires. The longest
     put is printed, not judged."""
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     count = 3000                                       # 3 s of puts: three leases of the stopped peer
     with _ready_children(STALLED, ("pub", "sub"), ep, str(count)) as (pub, sub):
         sub.send_signal(signal.SIGSTOP)
@@ -262,7 +254,7 @@ def test_put_to_a_stopped_low_latency_peer_keeps_returning():
         print(f"longest put while the peer was stopped: {words[3]} ms")
 
 
-def test_services_plan_low_latency_for_listed_services_only(tmp_path):
+def test_services_plan_low_latency_for_listed_services_only():
     from services.common import low_latency_services, zenoh_config_for
 
     r = robot_mod.load(ROOT / "configs" / "pisaro2.toml")
@@ -275,11 +267,9 @@ def test_services_plan_low_latency_for_listed_services_only(tmp_path):
 
 
 def test_low_latency_config_error_names_file_and_key(tmp_path):
-    text = (ROOT / "configs" / "pisaro2.toml").read_text()
+    text = private_copy(ROOT / "configs" / "pisaro2.toml", tmp_path / "run")
     text, n = re.subn(r"^low_latency = .*$", 'low_latency = ["control", "gripper"]', text, flags=re.M)
     assert n == 1
-    text = text.replace('zenoh_config = "zenoh/one-host.json5"',
-                        f'zenoh_config = "{ROOT}/configs/zenoh/one-host.json5"')
     path = tmp_path / "bad.toml"
     path.write_text(text)
     with pytest.raises(ConfigError) as exc:
@@ -294,11 +284,9 @@ def test_low_latency_across_hosts_is_refused(tmp_path):
     assert _endpoint_host("tcp/127.0.0.1:7451") == _endpoint_host("tcp/[::1]:7") == "localhost"
     assert _endpoint_host("unixsock-stream//tmp/z.sock") == "localhost"
     assert _endpoint_host("tls/192.168.10.3:7452") == "192.168.10.3"
-    text = (ROOT / "configs" / "pisaro2.toml").read_text()
+    text = private_copy(ROOT / "configs" / "pisaro2.toml", tmp_path / "run")
     text, n = re.subn(r'^camera = "tcp/127\.0\.0\.1:(\d+)"', r'camera = "tcp/192.168.10.3:\1"', text, flags=re.M)
     assert n == 1
-    text = text.replace('zenoh_config = "zenoh/one-host.json5"',
-                        f'zenoh_config = "{ROOT}/configs/zenoh/one-host.json5"')
     path = tmp_path / "two.toml"
     path.write_text(text)
     r = robot_mod.load(path)                  # a valid file: the plan is judged where the session is made
