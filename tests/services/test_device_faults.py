@@ -109,18 +109,21 @@ class DeviceRig(Rig):
             self.robot = robot_mod.load(self.cfg)
             self.stack = Stack(self.cfg, sim=True, log=self.lines.append)
 
+    def _on_state(self, r) -> None:
+        super()._on_state(r)
+        self.wfull.append((r.recv_ns, int(r.msg.stamp_ns), tuple(r.msg.error_bits), bool(r.msg.torque)))
+
     def start(self):
+        self.wfull = Log()          # filled by _on_state, the rig's one winch state subscription
         super().start()
         s, n = self.session, self.name
         dims = {"n": self.robot.n_cables, "dof": self.robot.dof}
-        self.vel, self.wfull, self.estops, self.xdot = Log(), Log(), Log(), Log()
+        self.vel, self.estops, self.xdot = Log(), Log(), Log()
         self.subs += [
             transport.Latest(s, M.sim_truth(n), M.TRUTH, dims=dims, on_message=lambda r: self.xdot.append(
                 (int(r.msg.stamp_ns), np.array(r.msg.Xdot)))),
             transport.Latest(s, M.imu_velocity(n), M.VELOCITY, dims=dims, on_message=lambda r: self.vel.append(
                 (r.recv_ns, int(r.msg.stamp_ns), int(r.msg.flags), np.array(r.msg.Xdot)))),
-            transport.Latest(s, M.winch_state(n), M.WINCH_STATE, dims=dims, on_message=lambda r: self.wfull.append(
-                (r.recv_ns, int(r.msg.stamp_ns), tuple(r.msg.error_bits), bool(r.msg.torque)))),
             transport.Latest(s, M.estop(n), M.ESTOP, on_message=lambda r: self.estops.append(
                 (r.recv_ns, r.msg.source, r.msg.reason, r.msg.engaged is not False))),
         ]

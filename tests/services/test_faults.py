@@ -101,6 +101,17 @@ class Rig:
         self.killed: set[str] = set()      # services the test kills (their exit status is -9)
         self._closers = []
 
+    def _on_goal(self, r) -> None:
+        """One subscription per key in the test process: the goal's fields and its provenance."""
+        m = r.msg
+        self.goals.append((r.recv_ns, int(m.stamp_ns), np.array(m.l2), m.mode))
+        self.goal_sources.append((r.recv_ns, int(m.stamp_ns), m.mode, m.source_ns))
+
+    def _on_state(self, r) -> None:
+        m = r.msg
+        self.wstate.append((r.recv_ns, int(m.stamp_ns), np.array(m.position_m)))
+        self.sources.append((int(m.stamp_ns), m.goal_source_ns, m.written_ns))
+
     def start(self):
         self.stack.start(wait_alive_s=60.0)
         cm = transport.open_session(zenoh_config_for(self.robot, "monitor"))
@@ -112,18 +123,12 @@ class Rig:
         self.sources = Log()        # winch state: (stamp_ns, goal_source_ns, written_ns)
         self.goal_sources = Log()   # winch goal: (recv_ns, stamp_ns, mode, source_ns)
         self.subs = [
-            transport.Latest(s, M.winch_goal(n), M.WINCH_GOAL, dims=dims, on_message=lambda r: self.goals.append(
-                (r.recv_ns, int(r.msg.stamp_ns), np.array(r.msg.l2), r.msg.mode))),
-            transport.Latest(s, M.winch_goal(n), M.WINCH_GOAL, dims=dims, on_message=lambda r: self.goal_sources.append(
-                (r.recv_ns, int(r.msg.stamp_ns), r.msg.mode, r.msg.source_ns))),
+            transport.Latest(s, M.winch_goal(n), M.WINCH_GOAL, dims=dims, on_message=self._on_goal),
             transport.Latest(s, M.pose(n), M.POSE, dims=dims, on_message=lambda r: self.poses.append(
                 (r.recv_ns, int(r.msg.stamp_ns), bool(r.msg.valid), r.msg.reason))),
             transport.Latest(s, M.control_status(n), M.CONTROL_STATUS, dims=dims, on_message=lambda r: self.status.append(
                 (r.recv_ns, r.msg.mode, bool(r.msg.armed), r.msg.hold_cause))),
-            transport.Latest(s, M.winch_state(n), M.WINCH_STATE, dims=dims, on_message=lambda r: self.wstate.append(
-                (r.recv_ns, int(r.msg.stamp_ns), np.array(r.msg.position_m)))),
-            transport.Latest(s, M.winch_state(n), M.WINCH_STATE, dims=dims, on_message=lambda r: self.sources.append(
-                (int(r.msg.stamp_ns), r.msg.goal_source_ns, r.msg.written_ns))),
+            transport.Latest(s, M.winch_state(n), M.WINCH_STATE, dims=dims, on_message=self._on_state),
             transport.Latest(s, M.sim_truth(n), M.TRUTH, dims=dims, on_message=lambda r: self.truth.append(
                 (int(r.msg.stamp_ns), np.array(r.msg.X)))),
             transport.Latest(s, M.all_status(n), M.SERVICE_STATUS, on_message=lambda r: self.health.append(
