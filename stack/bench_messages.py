@@ -12,7 +12,9 @@ wall clock), median and p99, for
   low-latency transport as between the stack's services (:func:`stack.transport.make_config`);
 - a 300 KB payload (a 640x480 mono8 Frame), with zenoh's shared-memory transport on and off;
 - with the subscriber's callback on a Python thread of its own (zenoh's default, as
-  ``transport.Latest``) and on zenoh's receiving thread (``Latest(direct=True)``).
+  ``transport.Latest``) and on zenoh's receiving thread (``Latest(direct=True)``);
+- the operating system's floor under all of them: the same small message on a plain TCP loopback socket,
+  no zenoh, received by a thread blocked in ``recv`` (:func:`run_socket`).
 
 The publisher is a second process (this module run with ``--child``), both peers on tcp/127.0.0.1
 with scouting off. Figures move with the machine's load; compare medians and ratios.
@@ -24,6 +26,7 @@ import argparse
 import os
 import socket
 import statistics
+import struct
 import subprocess
 import sys
 import threading
@@ -110,6 +113,70 @@ def _run(kind: str, count: int, period_s: float, express: bool, shm: bool,
     return lat
 
 
+def _socket_child(port: int, count: int, period_s: float) -> int:
+    """Sender of :func:`run_socket`: the same WinchGoal, length-prefixed, on a plain TCP socket."""
+    l2 = np.array([1.0, 1.1, 1.2])
+    with socket.create_connection(("127.0.0.1", port), timeout=30.0) as sock:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        next_t = time.monotonic()
+        for seq in range(count):
+            next_t += period_s
+            payload = messages.encode(messages.WINCH_GOAL, seq=seq, stamp_ns=time.time_ns(), l2=l2,
+                                      mode="position")
+            sock.sendall(struct.pack("<I", len(payload)) + payload)
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+    return 0
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
+    buf = bytearray()
+    while len(buf) < n:
+        chunk = sock.recv(n - len(buf))
+        if not chunk:
+            return None
+        buf += chunk
+    return bytes(buf)
+
+
+def run_socket(count: int, period_s: float = 1e-3) -> list[float]:
+    """The operating system's floor under :func:`_run`: the same message between two processes on a plain
+    TCP loopback socket, received by a thread blocked in ``recv`` (as zenoh's receiving thread waits on its
+    socket) and decoded there, no zenoh. One-way latencies in seconds."""
+    lat: list[float] = []
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        srv.settimeout(60.0)
+        port = srv.getsockname()[1]
+        child = subprocess.Popen([sys.executable, "-m", "stack.bench_messages", "--socket-child", str(port),
+                                  str(count), str(period_s)], env=dict(os.environ))
+        try:
+            conn, _ = srv.accept()
+            with conn:
+                conn.settimeout(60.0 + count * period_s * 2)
+
+                def receive():
+                    while len(lat) < count:
+                        head = _recv_exact(conn, 4)
+                        body = head and _recv_exact(conn, struct.unpack("<I", head)[0])
+                        if not body:
+                            return
+                        msg = messages.decode(messages.WINCH_GOAL, body)
+                        lat.append((time.time_ns() - msg.stamp_ns) * 1e-9)
+
+                rx = threading.Thread(target=receive, name="socket-rx", daemon=True)
+                rx.start()
+                rx.join(60.0 + count * period_s * 2)
+            child.wait(timeout=30.0)
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait()
+    return lat
+
+
 def _report(label: str, lat: list[float], count: int):
     if not lat:
         print(f"{label:44s} no message received")
@@ -127,7 +194,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--small", type=int, default=2000, help="small messages per run")
     ap.add_argument("--large", type=int, default=300, help="300 KB messages per run")
     ap.add_argument("--child", nargs=7, help=argparse.SUPPRESS)
+    ap.add_argument("--socket-child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.socket_child:
+        port, count, period = args.socket_child
+        return _socket_child(int(port), int(count), float(period))
     if args.child:
         port, kind, count, period, express, shm, low_latency = args.child
         return _child(int(port), kind, int(count), float(period), bool(int(express)), bool(int(shm)),
@@ -156,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for label, kind, count, period, express, shm, direct, low_latency in runs:
         _report(label, _run(kind, count, period, express, shm, direct, low_latency), count)
+    _report("small WinchGoal, 1 kHz, plain TCP socket, no zenoh", run_socket(args.small), args.small)
     return 0
 
 

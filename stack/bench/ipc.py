@@ -7,7 +7,9 @@
   (:func:`stack.bench_messages._run`): the stack's path for goals (zenoh's low-latency transport between
   two services of ``[services].low_latency``, express publisher, decoded on zenoh's receiving thread as
   ``transport.Latest(direct=True)`` in the event-driven winch, one zenoh worker thread per process) against
-  the same message on zenoh's queued transport; again with the CPU latency request where permitted.
+  the same message on zenoh's queued transport; again with the CPU latency request where permitted. The
+  operating system's floor under both: the same message on a plain TCP loopback socket, no zenoh
+  (:func:`stack.bench_messages.run_socket`).
 - Winch cycle: :class:`stack.devices.dynamixel.WinchBus` ``cycle()`` (GroupSyncWrite of 3 goals +
   GroupSyncRead of current, velocity and position) against :class:`sim.dynamixel.server.BusServerProcess`
   in its own process, with and without modelled wire time; baseline: the bare dynamixel_sdk cycle of
@@ -97,23 +99,36 @@ def messages(n: int) -> list[dict]:
             f"thread as the event-driven winch does, ZENOH_RUNTIME {os.environ.get('ZENOH_RUNTIME', 'default')!r}; "
             f"{len(stack_path)} and {len(queued)} of {n} kept (first 10 dropped as warm-up); "
             "stamp_ns before encode -> subscriber callback after decode, same host clock")
+    floor = trimmed(bm.run_socket(n, 1e-3))
+    fm, fp = stats_us(floor)
+    floor_note = ("the operating system's floor under any transport: the same WinchGoal at 1 kHz, length-prefixed on "
+                  "a plain TCP loopback socket (TCP_NODELAY), received and decoded by a Python thread blocked in "
+                  f"recv (stack.bench_messages.run_socket), no zenoh; {len(floor)} of {n} kept; p99 {fp:.0f} us")
     figs = [
         figure("messages.control_median", "control message one-way between processes, median", m, "us",
                base, bm_, "<= 100", note),
         figure("messages.control_p99", "control message one-way between processes, p99", p, "us",
                base, bp, "<= 250", note),
+        figure("messages.socket_floor_median", "the same message on a plain TCP socket, no zenoh, median", fm,
+               "us", "the stack's path (messages.control_median)", m, None, floor_note),
     ]
     req = latency_request()
     if req is not None:
         with req:
             rt = trimmed(bm._run("small", n, 1e-3, True, True, True, low_latency=True))
+            rfloor = trimmed(bm.run_socket(n, 1e-3))
         rm, rp = stats_us(rt)
+        rfm, rfp = stats_us(rfloor)
         rbase = "the same path without the request (messages.control_median / _p99)"
         figs += [
             figure("messages.control_median_rt", "control message one-way between processes, CPU latency "
                    "request 0 us, median", rm, "us", rbase, m, "<= 100", f"{RT_NOTE}; {len(rt)} kept"),
             figure("messages.control_p99_rt", "control message one-way between processes, CPU latency "
                    "request 0 us, p99", rp, "us", rbase, p, "<= 250", f"{RT_NOTE}; {len(rt)} kept"),
+            figure("messages.socket_floor_median_rt", "the same message on a plain TCP socket, no zenoh, CPU "
+                   "latency request 0 us, median", rfm, "us", "the stack's path with the request "
+                   "(messages.control_median_rt)", rm, None,
+                   f"{RT_NOTE}; {len(rfloor)} of {n} kept; p99 {rfp:.0f} us"),
         ]
     return figs
 
