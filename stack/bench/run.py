@@ -142,9 +142,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="small sample counts, no running stack (no end-to-end, CPU or RSS figures)")
     p.add_argument("--samples", type=int, default=None, help="base sample count (default 1000, 100 with --quick)")
     p.add_argument("--topics", help=f"comma-separated subset of {','.join(TOPICS)}")
+    p.add_argument("--compare", nargs=2, metavar=("OLD", "NEW"),
+                   help="compare two --json files figure by figure (runs nothing; exit 1 if a figure's ratio "
+                        "to its baseline fell by more than --tolerance or a met target is now missed)")
+    p.add_argument("--tolerance", type=float, default=None,
+                   help="with --compare: relative change of a ratio taken for a real change (default 0.15)")
 
 
 def run_cli(args) -> int:
+    if args.compare:
+        from .compare import DEFAULT_TOLERANCE, run_compare
+        tol = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
+        if not 0.0 <= tol < 1.0:
+            print("cdpr bench: --tolerance must be in [0, 1)", file=sys.stderr)
+            return 2
+        return run_compare(args.compare[0], args.compare[1], tol)
+    if args.tolerance is not None:
+        print("cdpr bench: --tolerance applies to --compare only", file=sys.stderr)
+        return 2
     if args.samples is not None and args.samples < 1:
         print("cdpr bench: --samples must be >= 1", file=sys.stderr)
         return 2
