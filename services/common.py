@@ -77,10 +77,15 @@ def low_latency_services(robot) -> frozenset[str]:
     """``[services].low_latency``: the services whose sessions use zenoh's low-latency transport (see
     :func:`stack.transport.make_config`; a link uses it only when both of its ends are listed).
 
-    All the listed services that have an endpoint must listen on one host: on a link between two hosts
-    the low-latency transport of zenoh 1.10 did not notice a dead link (a cut veth link between two network
-    namespaces: control had not seen the camera's liveliness token go five leases later), so such a link
-    must keep the queued transport.
+    All the listed services that have an endpoint must listen on one host, so that a link between two hosts
+    keeps the queued transport: on it a put to a peer behind a congested or cut network link is dropped after
+    at most 1 ms, while on the low-latency transport, which has no congestion control, it waits for the
+    socket, on the publishing thread (the camera's frame thread), until the peer's lease expires. A network
+    link is where that can happen, and the low-latency transport saves only a thread hand-off per message.
+    (That transport was first refused across hosts because control had not noticed a cut veth link between
+    two network namespaces five leases later; that run also had zenoh on one worker thread, the cause
+    :func:`single_host_plan` explains. With zenoh's default runtime, the low-latency transport between the
+    two hosts of tests/services/test_two_hosts.py noticed the cut within the lease in 5 runs of 5.)
 
     The names themselves were checked when the robot description was loaded (``stack.config``).
 
@@ -105,10 +110,17 @@ def single_host_plan(robot) -> bool:
     """Whether every endpoint of ``[services]`` (and the router's) is on one host.
 
     Only then do the low-latency services also run zenoh on one worker thread
-    (:func:`stack.transport.use_single_worker_runtime`): with it, a service of the two-host plan did not
-    notice a dead link to the other host (the cut veth link of tests/services/test_two_hosts.py: control had
-    not seen the camera's token go five leases later, on zenoh 1.10's queued transport), while on one host
-    a stopped or killed peer is noticed as with zenoh's default runtime (tests/stack/test_low_latency.py).
+    (:func:`stack.transport.use_single_worker_runtime`). Zenoh 1.10 sets a 10 s ``SO_LINGER`` on its TCP
+    sockets (``TCP_LINGER_TIMEOUT``, fixed when zenoh is built) and closes a link whose lease expired with a
+    blocking ``close()``; when the peer is unreachable (a cut network link) and data is still unsent, that
+    call waits the 10 s, on the thread that runs it. With every zenoh runtime of the process on one worker,
+    that thread is the only one: for those 10 s no other link is served and no lease is checked. Measured
+    with the cut veth link of tests/services/test_two_hosts.py and one receiving worker
+    (``ZENOH_RUNTIME='(rx: (worker_threads: 1))'``): the receiving thread sat in ``close()`` and control
+    noticed the camera's loss 11.9 s after the cut (the 2 s lease plus the 10 s linger) instead of 2.0 s;
+    with two receiving workers and the other runtimes handed over to them, 1 run of 2 still missed it. On
+    one host a peer is never unreachable: a stopped or killed peer is noticed as with zenoh's default
+    runtime (tests/stack/test_low_latency.py).
     """
     svc = robot.config.get("services") or {}
     eps = list((svc.get("endpoints") or {}).values())
