@@ -106,9 +106,7 @@ def _run(kind: str, count: int, period_s: float, express: bool, shm: bool,
             done.wait(60.0 + count * period_s * 2)
             child.wait(timeout=30.0)
         finally:
-            if child.poll() is None:
-                child.kill()
-                child.wait()
+            _reap(child)
             sub.undeclare()
     return lat
 
@@ -171,10 +169,15 @@ def run_socket(count: int, period_s: float = 1e-3) -> list[float]:
                 rx.join(60.0 + count * period_s * 2)
             child.wait(timeout=30.0)
         finally:
-            if child.poll() is None:
-                child.kill()
-                child.wait()
+            _reap(child)
     return lat
+
+
+def _reap(child: subprocess.Popen) -> None:
+    """Kill the sender if it still runs (a run that timed out) and wait for it."""
+    if child.poll() is None:
+        child.kill()
+        child.wait()
 
 
 def _report(label: str, lat: list[float], count: int):

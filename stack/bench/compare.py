@@ -9,6 +9,13 @@ itself changed (the real-time figures' baselines are the unprivileged ones) the 
 ratio's definition. Figures without a ratio get no verdict. A target met in OLD and missed in NEW is
 listed apart, whatever the verdict.
 
+Runs of the same code on this host differ by more than that in several figures (p99s, loop lateness,
+the figures whose baseline runs at another moment, and the host itself drifts within an hour): one run
+against another flagged 6-15 figures at 15 % and still 0-3 at 50 %; two runs against one, 3-6 at 15 %.
+So each side may be several runs (``OLD1.json,OLD2.json``): a figure then has regressed only when the new
+runs' values and ratios are all worse than all the old runs' by more than the tolerance. A flagged figure
+is a reason to run both sides again, not yet a verdict.
+
 The exit status is 1 when a figure regressed or a met target is now missed, 0 otherwise, 2 when a file
 cannot be read: a change can be checked with two runs, before and after.
 """
@@ -64,30 +71,73 @@ def _better_is_smaller(f: dict) -> bool | None:
     return abs(r - b / v) <= abs(r - v / b)
 
 
-def compare(old: dict[str, dict], new: dict[str, dict], tolerance: float = DEFAULT_TOLERANCE) -> dict:
-    """Rows for the keys of both runs, with a verdict each, and the keys of one run only.
+def _side(runs: list[dict[str, dict]], key: str) -> list[dict]:
+    return [r[key] for r in runs if key in r]
+
+
+def _nums(figs: list[dict], field: str) -> list[float]:
+    return [f[field] for f in figs if isinstance(f.get(field), (int, float)) and math.isfinite(f[field])]
+
+
+def _median(xs: list[float]) -> float | None:
+    if not xs:
+        return None
+    ys = sorted(xs)
+    m = len(ys) // 2
+    return ys[m] if len(ys) % 2 else 0.5 * (ys[m - 1] + ys[m])
+
+
+def _apart(old: list[float], new: list[float], tolerance: float, larger_worse: bool) -> bool:
+    """Every new value worse than every old one by more than ``tolerance`` (relative)."""
+    if not old or not new:
+        return False
+    if larger_worse:
+        return min(new) > max(old) * (1.0 + tolerance)
+    return max(new) < min(old) * (1.0 - tolerance)
+
+
+def compare(old, new, tolerance: float = DEFAULT_TOLERANCE) -> dict:
+    """Rows for the keys of both sides, with a verdict each, and the keys of one side only.
+
+    ``old`` and ``new`` are each one run (figures by key, as :func:`load` returns) or a list of runs of
+    the same code. A figure *regressed* when every new value is worse than every old one and every new
+    ratio lower than every old one, each by more than ``tolerance``; *improved* the other way round; else
+    *same*. With one run a side, that is the change of the value and of the ratio.
 
     Returns ``{"rows": [...], "only_old": [...], "only_new": [...], "regressed": [...], "lost_targets": [...]}``;
     a row is ``{"key", "name", "unit", "old", "new", "value_change", "old_ratio", "new_ratio", "ratio_change",
-    "old_met", "new_met", "verdict"}`` with verdict ``"regressed"``, ``"improved"``, ``"same"`` or ``""`` (no
-    ratio)."""
+    "old_met", "new_met", "verdict"}`` (values and ratios: the medians of the side's runs; ``*_met``: True
+    when met in every run of the side, False when missed in every one, else None) with verdict
+    ``"regressed"``, ``"improved"``, ``"same"`` or ``""`` (no ratio)."""
+    olds = [old] if isinstance(old, dict) else list(old)
+    news = [new] if isinstance(new, dict) else list(new)
+    keys_old = {k for r in olds for k in r}
+    keys_new = [k for k in dict.fromkeys(k for r in news for k in r)]
     rows = []
-    for key in [k for k in new if k in old]:
-        o, n = old[key], new[key]
-        rc = _change(o.get("ratio"), n.get("ratio"))
-        vc = _change(o.get("value"), n.get("value"))
-        smaller = _better_is_smaller(n)
+    for key in [k for k in keys_new if k in keys_old]:
+        o, n = _side(olds, key), _side(news, key)
+        ov, nv, orat, nrat = _nums(o, "value"), _nums(n, "value"), _nums(o, "ratio"), _nums(n, "ratio")
+        smaller = _better_is_smaller(n[-1])
         verdict = ""
-        if rc is not None and vc is not None and smaller is not None:
-            worse = vc > tolerance if smaller else vc < -tolerance
-            better = vc < -tolerance if smaller else vc > tolerance
-            verdict = ("regressed" if worse and rc < -tolerance else
-                       "improved" if better and rc > tolerance else "same")
-        rows.append({"key": key, "name": n.get("name", key), "unit": n.get("unit", ""), "old": o.get("value"),
-                     "new": n.get("value"), "value_change": vc,
-                     "old_ratio": o.get("ratio"), "new_ratio": n.get("ratio"), "ratio_change": rc,
-                     "old_met": o.get("met"), "new_met": n.get("met"), "verdict": verdict})
-    return {"rows": rows, "only_old": sorted(set(old) - set(new)), "only_new": sorted(set(new) - set(old)),
+        if ov and nv and orat and nrat and smaller is not None:
+            if _apart(ov, nv, tolerance, larger_worse=smaller) and _apart(orat, nrat, tolerance, False):
+                verdict = "regressed"
+            elif _apart(ov, nv, tolerance, larger_worse=not smaller) and _apart(orat, nrat, tolerance, True):
+                verdict = "improved"
+            else:
+                verdict = "same"
+
+        def met(figs):
+            flags = [f.get("met") for f in figs]
+            return True if flags and all(x is True for x in flags) else \
+                False if flags and all(x is False for x in flags) else None
+
+        mo, mn, ro, rn = _median(ov), _median(nv), _median(orat), _median(nrat)
+        rows.append({"key": key, "name": n[-1].get("name", key), "unit": n[-1].get("unit", ""), "old": mo,
+                     "new": mn, "value_change": _change(mo, mn), "old_ratio": ro, "new_ratio": rn,
+                     "ratio_change": _change(ro, rn), "old_met": met(o), "new_met": met(n), "verdict": verdict})
+    return {"rows": rows, "only_old": sorted(keys_old - set(keys_new)),
+            "only_new": sorted(set(keys_new) - keys_old),
             "regressed": [r["key"] for r in rows if r["verdict"] == "regressed"],
             "lost_targets": [r["key"] for r in rows if r["old_met"] is True and r["new_met"] is False]}
 
@@ -119,10 +169,12 @@ def print_comparison(res: dict, out=None) -> None:
     print(f"targets met before and missed now: {', '.join(res['lost_targets']) or 'none'}", file=out)
 
 
-def run_compare(old_path: str, new_path: str, tolerance: float = DEFAULT_TOLERANCE, out=None) -> int:
-    """The CLI's ``--compare``: exit status as the module docstring says."""
+def run_compare(old_paths: str, new_paths: str, tolerance: float = DEFAULT_TOLERANCE, out=None) -> int:
+    """The CLI's ``--compare``: each side one file or several, comma-separated; exit status as the module
+    docstring says."""
     try:
-        res = compare(load(old_path), load(new_path), tolerance)
+        res = compare([load(p) for p in old_paths.split(",") if p],
+                      [load(p) for p in new_paths.split(",") if p], tolerance)
     except BenchFileError as exc:
         print(f"cdpr bench --compare: {exc}", file=sys.stderr)
         return 2

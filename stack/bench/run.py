@@ -143,8 +143,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, default=None, help="base sample count (default 1000, 100 with --quick)")
     p.add_argument("--topics", help=f"comma-separated subset of {','.join(TOPICS)}")
     p.add_argument("--compare", nargs=2, metavar=("OLD", "NEW"),
-                   help="compare two --json files figure by figure (runs nothing; exit 1 if a figure's ratio "
-                        "to its baseline fell by more than --tolerance or a met target is now missed)")
+                   help="compare --json files figure by figure, each side one file or several comma-separated "
+                        "runs (runs nothing; exit 1 if a figure's values and ratios to its baseline all got worse "
+                        "by more than --tolerance, or a target met in every old run is missed in every new one)")
     p.add_argument("--tolerance", type=float, default=None,
                    help="with --compare: relative change of a ratio taken for a real change (default 0.15)")
 

@@ -81,3 +81,27 @@ def test_bad_files_and_options_are_refused_with_the_file_named(tmp_path, capsys)
     assert bench_run.main(["--compare", str(old), str(old), "--tolerance", "1.5"]) == 2
     assert bench_run.main(["--tolerance", "0.2", "--quick"]) == 2
     assert "--tolerance applies to --compare only" in capsys.readouterr().err
+
+
+def test_sides_of_several_runs_compare_their_ranges(tmp_path):
+    def run(v, b):
+        return {"lat": figure("lat", "latency", v, "us", "slow path", b)}
+
+    old = [run(100.0, 200.0), run(140.0, 240.0)]            # ratios 2.0 and 1.71
+    # 150 us against 100-140 us: within 15 % of the old runs' worst value, so not a regression
+    assert cmp.compare(old, [run(150.0, 200.0)])["regressed"] == []
+    # every new value and ratio worse than every old one by more than 15 %
+    res = cmp.compare(old, [run(170.0, 200.0), run(180.0, 210.0)])
+    assert res["regressed"] == ["lat"]
+    row = res["rows"][0]
+    assert row["old"] == 120.0 and row["new"] == 175.0          # the sides' medians
+    # one new run inside the old range: same, even though the other is far worse
+    assert cmp.compare(old, [run(120.0, 220.0), run(400.0, 200.0)])["rows"][0]["verdict"] == "same"
+    assert cmp.compare(old, [run(60.0, 200.0)])["rows"][0]["verdict"] == "improved"
+
+
+def test_cli_takes_comma_separated_runs(tmp_path, capsys):
+    old, new = _runs(tmp_path)
+    assert bench_run.main(["--compare", f"{old},{old}", str(new)]) == 1
+    assert "regressed (value and ratio worse by more than the tolerance): lat, rtf" in capsys.readouterr().out
+    assert bench_run.main(["--compare", f"{old},{new}", str(new)]) == 0      # new is inside the range
