@@ -138,39 +138,66 @@ def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
     return bytes(buf)
 
 
-def run_socket(count: int, period_s: float = 1e-3) -> list[float]:
-    """The operating system's floor under :func:`_run`: the same message between two processes on a plain
-    TCP loopback socket, received by a thread blocked in ``recv`` (as zenoh's receiving thread waits on its
-    socket) and decoded there, no zenoh. One-way latencies in seconds."""
+def run_socket(count: int, period_s: float = 1e-3, timeout_s: float = 60.0) -> list[float]:
+    """The floor under :func:`_run`: the same message between two processes on a plain TCP loopback
+    socket, received by a thread waiting on it (as zenoh's receiving thread waits on its socket) and
+    decoded there with the same codec, no zenoh. One-way latencies in seconds.
+
+    Raises
+    ------
+    RuntimeError
+        The sender exited before it connected.
+    TimeoutError
+        It did not connect within ``timeout_s``.
+    """
     lat: list[float] = []
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as srv:
         srv.bind(("127.0.0.1", 0))
         srv.listen(1)
-        srv.settimeout(60.0)
+        srv.settimeout(0.25)
         port = srv.getsockname()[1]
         child = subprocess.Popen([sys.executable, "-m", "stack.bench_messages", "--socket-child", str(port),
                                   str(count), str(period_s)], env=dict(os.environ))
         try:
-            conn, _ = srv.accept()
+            deadline = time.monotonic() + timeout_s
+            while True:
+                try:
+                    conn, _ = srv.accept()
+                    break
+                except TimeoutError:
+                    if child.poll() is not None:
+                        raise RuntimeError(f"the sender exited with {child.returncode} before it connected") \
+                            from None
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"the sender did not connect within {timeout_s:g} s") from None
             with conn:
-                conn.settimeout(60.0 + count * period_s * 2)
+                run_s = timeout_s + count * period_s * 2
+                conn.settimeout(run_s)
 
                 def receive():
-                    while len(lat) < count:
-                        head = _recv_exact(conn, 4)
-                        body = head and _recv_exact(conn, struct.unpack("<I", head)[0])
-                        if not body:
-                            return
-                        msg = messages.decode(messages.WINCH_GOAL, body)
-                        lat.append((time.time_ns() - msg.stamp_ns) * 1e-9)
+                    try:
+                        while len(lat) < count:
+                            head = _recv_exact(conn, 4)
+                            body = head and _recv_exact(conn, struct.unpack("<I", head)[0])
+                            if not body:
+                                return
+                            msg = messages.decode(messages.WINCH_GOAL, body)
+                            lat.append((time.time_ns() - msg.stamp_ns) * 1e-9)
+                    except OSError:          # a timeout, or the socket shut down below
+                        return
 
                 rx = threading.Thread(target=receive, name="socket-rx", daemon=True)
                 rx.start()
-                rx.join(60.0 + count * period_s * 2)
+                rx.join(run_s)
+                try:
+                    conn.shutdown(socket.SHUT_RDWR)      # wakes a receiver still waiting
+                except OSError:
+                    pass
+                rx.join(5.0)
             child.wait(timeout=30.0)
         finally:
             _reap(child)
-    return lat
+    return list(lat)
 
 
 def _reap(child: subprocess.Popen) -> None:

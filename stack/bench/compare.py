@@ -3,21 +3,24 @@
 This machine's speed moves by tens of percent between runs, and a figure's value moves with it; its
 baseline, measured in the same run, moves too. So a figure has *regressed* only when both its value got
 worse and its ratio to its baseline (:mod:`stack.bench.figures`; above 1 is better than the baseline) fell,
-each by more than ``tolerance`` (default 15 %): a slower host moves the value alone, a baseline that
+each by more than ``tolerance`` (default 15 %: worse means beyond a factor 1.15 either way, a time
+above 1.15 x, a ratio or a real-time factor below 1 / 1.15 x): a slower host moves the value alone, a baseline that
 itself changed (the real-time figures' baselines are the unprivileged ones) the ratio alone. It has
 *improved* when both moved the other way by more. Whether smaller or larger is better comes from the
-ratio's definition. Figures without a ratio get no verdict. A target met in OLD and missed in NEW is
-listed apart, whatever the verdict.
+figure's target (``>=``: larger), else from how its ratio was formed. Figures without a ratio get no
+verdict. A target met in every OLD run and missed in every NEW run is listed apart, whatever the verdict
+(a run without the figure does not count).
 
 Runs of the same code on this host differ by more than that in several figures (p99s, loop lateness,
 the figures whose baseline runs at another moment, and the host itself drifts within an hour): one run
-against another flagged 6-15 figures at 15 % and still 0-3 at 50 %; two runs against one, 3-6 at 15 %.
+against another flagged 6-15 figures at 15 % and still 3-7 at 50 %; two runs against one, 3-7 at 15 %
+and 2-3 at 50 % (three runs of one day and two of the day before).
 So each side may be several runs (``OLD1.json,OLD2.json``): a figure then has regressed only when the new
 runs' values and ratios are all worse than all the old runs' by more than the tolerance. A flagged figure
 is a reason to run both sides again, not yet a verdict.
 
-The exit status is 1 when a figure regressed or a met target is now missed, 0 otherwise, 2 when a file
-cannot be read: a change can be checked with two runs, before and after.
+The exit status is 1 when a figure regressed or a met target is now missed, 0 otherwise, 2 when a side
+names no file or a file cannot be read: a change can be checked with runs before and after.
 """
 
 from __future__ import annotations
@@ -27,11 +30,11 @@ import math
 import sys
 from pathlib import Path
 
-__all__ = ["load", "compare", "print_comparison", "DEFAULT_TOLERANCE"]
+__all__ = ["BenchFileError", "DEFAULT_TOLERANCE", "compare", "load", "print_comparison", "run_compare"]
 
 DEFAULT_TOLERANCE = 0.15
-"""Relative change of a figure's ratio taken for a real change (this host's run-to-run spread of the
-ratios is about 10 %; of the values, 20 % and more)."""
+"""Relative change of a figure's value and of its ratio taken for a real change (see the module
+docstring for how much runs of the same code differ here)."""
 
 
 class BenchFileError(ValueError):
@@ -63,12 +66,18 @@ def _change(old, new) -> float | None:
     return c if math.isfinite(c) else None
 
 
-def _better_is_smaller(f: dict) -> bool | None:
-    """From the figure's own ratio: ``baseline / value`` (smaller is better) or ``value / baseline``."""
-    v, b, r = f.get("value"), f.get("baseline_value"), f.get("ratio")
-    if not all(isinstance(x, (int, float)) and x for x in (v, b, r)):
-        return None
-    return abs(r - b / v) <= abs(r - v / b)
+def _better_is_smaller(figs: list[dict]) -> bool | None:
+    """Whether smaller is better, from the figures of one key: a target's operator if any has one (``<=``,
+    ``<``: smaller), else the first whose ratio tells ``baseline / value`` from ``value / baseline``."""
+    for f in figs:
+        op = str(f.get("target") or "").split()[:1]
+        if op:
+            return op[0] in ("<=", "<")
+    for f in figs:
+        v, b, r = f.get("value"), f.get("baseline_value"), f.get("ratio")
+        if all(isinstance(x, (int, float)) and math.isfinite(x) and x for x in (v, b, r)) and b != v:
+            return abs(r - b / v) <= abs(r - v / b)
+    return None
 
 
 def _side(runs: list[dict[str, dict]], key: str) -> list[dict]:
@@ -88,12 +97,22 @@ def _median(xs: list[float]) -> float | None:
 
 
 def _apart(old: list[float], new: list[float], tolerance: float, larger_worse: bool) -> bool:
-    """Every new value worse than every old one by more than ``tolerance`` (relative)."""
+    """Every new value worse than every old one by more than the factor ``1 + tolerance``."""
     if not old or not new:
         return False
     if larger_worse:
         return min(new) > max(old) * (1.0 + tolerance)
-    return max(new) < min(old) * (1.0 - tolerance)
+    return max(new) < min(old) / (1.0 + tolerance)
+
+
+def _met(figs: list[dict]) -> bool | None:
+    """True when met in every run (that has the figure), False when missed in every one, else None."""
+    flags = [f.get("met") for f in figs]
+    if flags and all(x is True for x in flags):
+        return True
+    if flags and all(x is False for x in flags):
+        return False
+    return None
 
 
 def compare(old, new, tolerance: float = DEFAULT_TOLERANCE) -> dict:
@@ -106,18 +125,28 @@ def compare(old, new, tolerance: float = DEFAULT_TOLERANCE) -> dict:
 
     Returns ``{"rows": [...], "only_old": [...], "only_new": [...], "regressed": [...], "lost_targets": [...]}``;
     a row is ``{"key", "name", "unit", "old", "new", "value_change", "old_ratio", "new_ratio", "ratio_change",
-    "old_met", "new_met", "verdict"}`` (values and ratios: the medians of the side's runs; ``*_met``: True
-    when met in every run of the side, False when missed in every one, else None) with verdict
-    ``"regressed"``, ``"improved"``, ``"same"`` or ``""`` (no ratio)."""
+    "old_met", "new_met", "verdict"}`` (values and ratios: the medians of the side's runs; ``*_met``: see
+    :func:`_met`) with verdict ``"regressed"``, ``"improved"``, ``"same"`` or ``""`` (no ratio or no
+    direction).
+
+    Raises
+    ------
+    ValueError
+        A side has no run, or ``tolerance`` is not in [0, 1).
+    """
     olds = [old] if isinstance(old, dict) else list(old)
     news = [new] if isinstance(new, dict) else list(new)
+    if not olds or not news:
+        raise ValueError("each side needs at least one run")
+    if not 0.0 <= tolerance < 1.0:
+        raise ValueError(f"tolerance must be in [0, 1), got {tolerance}")
     keys_old = {k for r in olds for k in r}
-    keys_new = [k for k in dict.fromkeys(k for r in news for k in r)]
+    keys_new = list(dict.fromkeys(k for r in news for k in r))
     rows = []
     for key in [k for k in keys_new if k in keys_old]:
         o, n = _side(olds, key), _side(news, key)
         ov, nv, orat, nrat = _nums(o, "value"), _nums(n, "value"), _nums(o, "ratio"), _nums(n, "ratio")
-        smaller = _better_is_smaller(n[-1])
+        smaller = _better_is_smaller(o + n)
         verdict = ""
         if ov and nv and orat and nrat and smaller is not None:
             if _apart(ov, nv, tolerance, larger_worse=smaller) and _apart(orat, nrat, tolerance, False):
@@ -127,15 +156,10 @@ def compare(old, new, tolerance: float = DEFAULT_TOLERANCE) -> dict:
             else:
                 verdict = "same"
 
-        def met(figs):
-            flags = [f.get("met") for f in figs]
-            return True if flags and all(x is True for x in flags) else \
-                False if flags and all(x is False for x in flags) else None
-
         mo, mn, ro, rn = _median(ov), _median(nv), _median(orat), _median(nrat)
         rows.append({"key": key, "name": n[-1].get("name", key), "unit": n[-1].get("unit", ""), "old": mo,
                      "new": mn, "value_change": _change(mo, mn), "old_ratio": ro, "new_ratio": rn,
-                     "ratio_change": _change(ro, rn), "old_met": met(o), "new_met": met(n), "verdict": verdict})
+                     "ratio_change": _change(ro, rn), "old_met": _met(o), "new_met": _met(n), "verdict": verdict})
     return {"rows": rows, "only_old": sorted(keys_old - set(keys_new)),
             "only_new": sorted(set(keys_new) - keys_old),
             "regressed": [r["key"] for r in rows if r["verdict"] == "regressed"],
@@ -172,9 +196,12 @@ def print_comparison(res: dict, out=None) -> None:
 def run_compare(old_paths: str, new_paths: str, tolerance: float = DEFAULT_TOLERANCE, out=None) -> int:
     """The CLI's ``--compare``: each side one file or several, comma-separated; exit status as the module
     docstring says."""
+    olds, news = [p for p in old_paths.split(",") if p], [p for p in new_paths.split(",") if p]
+    if not olds or not news:
+        print("cdpr bench --compare: each side needs at least one --json file", file=sys.stderr)
+        return 2
     try:
-        res = compare([load(p) for p in old_paths.split(",") if p],
-                      [load(p) for p in new_paths.split(",") if p], tolerance)
+        res = compare([load(p) for p in olds], [load(p) for p in news], tolerance)
     except BenchFileError as exc:
         print(f"cdpr bench --compare: {exc}", file=sys.stderr)
         return 2

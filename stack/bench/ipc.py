@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 
 import numpy as np
 
@@ -81,6 +82,18 @@ def frames(n: int, rate_hz: float = 500.0) -> list[dict]:
     return figs
 
 
+def _floor(n: int) -> tuple[list[float], str]:
+    """:func:`stack.bench_messages.run_socket`, trimmed; a failure gives no samples (a NaN figure) and its
+    reason for the note, so that the control messages' own figures are kept."""
+    from stack import bench_messages as bm
+
+    try:
+        lat = bm.run_socket(n, 1e-3)
+    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+        return [], f"; FAILED: {type(exc).__name__}: {exc}"
+    return lat[min(10, len(lat) // 10):], ""
+
+
 def messages(n: int) -> list[dict]:
     """One-way latency of a small control message between two processes."""
     from stack import bench_messages as bm
@@ -99,24 +112,25 @@ def messages(n: int) -> list[dict]:
             f"thread as the event-driven winch does, ZENOH_RUNTIME {os.environ.get('ZENOH_RUNTIME', 'default')!r}; "
             f"{len(stack_path)} and {len(queued)} of {n} kept (first 10 dropped as warm-up); "
             "stamp_ns before encode -> subscriber callback after decode, same host clock")
-    floor = trimmed(bm.run_socket(n, 1e-3))
-    fm, fp = stats_us(floor)
-    floor_note = ("the operating system's floor under any transport: the same WinchGoal at 1 kHz, length-prefixed on "
-                  "a plain TCP loopback socket (TCP_NODELAY), received and decoded by a Python thread blocked in "
-                  f"recv (stack.bench_messages.run_socket), no zenoh; {len(floor)} of {n} kept; p99 {fp:.0f} us")
     figs = [
         figure("messages.control_median", "control message one-way between processes, median", m, "us",
                base, bm_, "<= 100", note),
         figure("messages.control_p99", "control message one-way between processes, p99", p, "us",
                base, bp, "<= 250", note),
-        figure("messages.socket_floor_median", "the same message on a plain TCP socket, no zenoh, median", fm,
-               "us", "the stack's path (messages.control_median)", m, None, floor_note),
     ]
+    floor, floor_err = _floor(n)
+    fm, fp = stats_us(floor)
+    floor_note = ("the floor under any transport between two Python processes: the same WinchGoal at 1 kHz, "
+                  "length-prefixed on a plain TCP loopback socket (TCP_NODELAY), received and decoded with the same "
+                  "codec by a thread waiting on the socket (stack.bench_messages.run_socket), no zenoh; "
+                  f"{len(floor)} of {n} kept; p99 {fp:.0f} us{floor_err}")
+    figs.append(figure("messages.socket_floor_median", "the same message on a plain TCP socket, no zenoh, median",
+                       fm, "us", "the stack's path (messages.control_median)", m, None, floor_note))
     req = latency_request()
     if req is not None:
         with req:
             rt = trimmed(bm._run("small", n, 1e-3, True, True, True, low_latency=True))
-            rfloor = trimmed(bm.run_socket(n, 1e-3))
+            rfloor, rfloor_err = _floor(n)
         rm, rp = stats_us(rt)
         rfm, rfp = stats_us(rfloor)
         rbase = "the same path without the request (messages.control_median / _p99)"
@@ -128,7 +142,7 @@ def messages(n: int) -> list[dict]:
             figure("messages.socket_floor_median_rt", "the same message on a plain TCP socket, no zenoh, CPU "
                    "latency request 0 us, median", rfm, "us", "the stack's path with the request "
                    "(messages.control_median_rt)", rm, None,
-                   f"{RT_NOTE}; {len(rfloor)} of {n} kept; p99 {rfp:.0f} us"),
+                   f"{RT_NOTE}; {len(rfloor)} of {n} kept; p99 {rfp:.0f} us{rfloor_err}"),
         ]
     return figs
 

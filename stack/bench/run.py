@@ -147,12 +147,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "runs (runs nothing; exit 1 if a figure's values and ratios to its baseline all got worse "
                         "by more than --tolerance, or a target met in every old run is missed in every new one)")
     p.add_argument("--tolerance", type=float, default=None,
-                   help="with --compare: relative change of a ratio taken for a real change (default 0.15)")
+                   help="with --compare: relative change of a value and of its ratio taken for a real change "
+                        "(default 0.15)")
 
 
 def run_cli(args) -> int:
     if args.compare:
         from .compare import DEFAULT_TOLERANCE, run_compare
+        given = [o for o, v in (("--json", args.json), ("--quick", args.quick), ("--samples", args.samples),
+                                ("--topics", args.topics)) if v]
+        if given:
+            print(f"cdpr bench: --compare runs nothing: {', '.join(given)} do not apply", file=sys.stderr)
+            return 2
         tol = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
         if not 0.0 <= tol < 1.0:
             print("cdpr bench: --tolerance must be in [0, 1)", file=sys.stderr)

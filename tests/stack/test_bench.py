@@ -71,3 +71,18 @@ def test_quick_run_writes_every_figure(tmp_path, capsys):
             assert isinstance(f["met"], bool), key
         assert f["name"] in printed
     assert data["meta"]["targets"] == sum(f["target"] is not None for f in figs.values())
+
+
+def test_socket_floor_receives_every_message_and_reports_a_dead_sender(monkeypatch):
+    from stack import bench_messages as bm
+
+    lat = bm.run_socket(50, 1e-3)
+    assert len(lat) == 50 and all(0.0 < x < 5.0 for x in lat)   # one-way, same host clock
+    real_popen = bm.subprocess.Popen
+
+    def dead_sender(cmd, **kw):
+        return real_popen([cmd[0], "-c", "raise SystemExit(3)"], **kw)
+
+    monkeypatch.setattr(bm.subprocess, "Popen", dead_sender)
+    with pytest.raises(RuntimeError, match="exited with 3 before it connected"):
+        bm.run_socket(50, 1e-3, timeout_s=30.0)

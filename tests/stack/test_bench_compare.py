@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from stack.bench import compare as cmp
 from stack.bench import run as bench_run
 from stack.bench.figures import figure
@@ -105,3 +107,47 @@ def test_cli_takes_comma_separated_runs(tmp_path, capsys):
     assert bench_run.main(["--compare", f"{old},{old}", str(new)]) == 1
     assert "regressed (value and ratio worse by more than the tolerance): lat, rtf" in capsys.readouterr().out
     assert bench_run.main(["--compare", f"{old},{new}", str(new)]) == 0      # new is inside the range
+
+
+def test_direction_from_the_target_and_runs_without_the_value(tmp_path):
+    def one(key, name, v, b, target=None):
+        return {key: figure(key, name, v, "x", "baseline", b, target)}
+
+    # a real-time factor falling to its baseline (ratio 1): the target says larger is better
+    res = cmp.compare(one("rtf", "real-time factor", 50.0, 5.0, ">= 30"), one("rtf", "real-time factor", 5.0, 5.0, ">= 30"))
+    assert res["regressed"] == ["rtf"] and res["lost_targets"] == ["rtf"]
+    # a run of the new side without the value: the other runs decide
+    old = [one("lat", "latency", 100.0, 200.0)]
+    new = [one("lat", "latency", 300.0, 200.0), one("lat", "latency", float("nan"), 200.0)]
+    assert cmp.compare(old, new)["regressed"] == ["lat"]
+
+
+def test_tolerance_is_one_factor_both_ways():
+    def lat(v):
+        return {"lat": figure("lat", "latency", v, "us", "b", 200.0)}
+
+    assert cmp.compare(lat(100.0), lat(116.0))["regressed"] == ["lat"]     # value x 1.16, ratio / 1.16
+    assert cmp.compare(lat(100.0), lat(114.0))["regressed"] == []
+    assert cmp.compare(lat(116.0), lat(100.0))["rows"][0]["verdict"] == "improved"
+
+
+def test_a_lost_target_alone_fails_the_comparison(tmp_path, capsys):
+    old = _write(tmp_path / "a.json", [figure("lost", "a target lost", 99.0, "us", "b", 198.0, "<= 100")])
+    new = _write(tmp_path / "b.json", [figure("lost", "a target lost", 101.0, "us", "b", 202.0, "<= 100")])
+    assert bench_run.main(["--compare", str(old), str(new)]) == 1
+    out = capsys.readouterr().out
+    assert "regressed (value and ratio worse by more than the tolerance): none" in out
+    assert "targets met before and missed now: lost" in out
+
+
+def test_empty_sides_and_run_options_are_refused(tmp_path, capsys):
+    old, new = _runs(tmp_path)
+    assert bench_run.main(["--compare", ",", str(new)]) == 2
+    assert "each side needs at least one --json file" in capsys.readouterr().err
+    assert bench_run.main(["--compare", str(old), str(new), "--quick"]) == 2
+    assert "--quick do not apply" in capsys.readouterr().err
+    assert bench_run.main(["--compare", str(old), str(tmp_path / "missing.json")]) == 2
+    assert "missing.json: not a readable JSON file" in capsys.readouterr().err
+    with pytest.raises(ValueError):
+        cmp.compare([], cmp.load(new))
+
