@@ -3,9 +3,11 @@
 Each cycle, on absolute deadlines at ``[services.winch].rate_hz`` (`stack.clock.Rate`):
 
 1. choose the goal: the latest `messages.WINCH_GOAL` if it is fresh (``now - stamp_ns <=
-   goal_timeout_ms``), in ``position`` mode and within the step limit of the last applied goal
-   (`max_goal_step_m`); otherwise hold the last applied goal (stale or missing goals, ``hold``
-   mode, refused jumps are counted). While the e-stop is engaged, or a motor reports a hardware
+   goal_timeout_ms``), in ``position`` mode and within the step limit (`max_goal_step_m`) of the goal
+   last sent to the motors, over the time since the last goal considered (applied or refused, none
+   after a hold: a refused goal never widens the next one's allowance, and goals that did not reach the
+   bus never add up); otherwise hold the last applied goal (stale, missing, older or repeated goals,
+   ``hold`` mode, refused jumps are counted). While the e-stop is engaged, or a motor reports a hardware
    error, the last applied goals are held and goals are refused; an e-stop release (ESTOP with
    ``engaged=False``) lets goals in again, still under the step limit from the held position;
 2. one bus cycle (`stack.devices.dynamixel.WinchBus.cycle_ticks`): GroupSyncWrite of the goal and
@@ -211,11 +213,13 @@ def run(ctx) -> None:
         try:
             msg = rec.msg
             if (not g.fast or estop_seen.is_set() or ctx.estop.is_set() or msg.mode != "position"
-                    or msg.stamp_ns == g.held_stamp or abs(now_ns() - msg.stamp_ns) > timeout_ns):
+                    or msg.stamp_ns in (g.held_stamp, g.ref_stamp) or abs(now_ns() - msg.stamp_ns) > timeout_ns):
                 wake.set()
                 return
-            held, held_stamp, g.held_source, cause = _gate(ctx, bus, msg, g.held, g.held_stamp, g.held_source,
-                                                           g.cause, v_max, goal_period, timeout_ns * 1e-9)
+            sent = g.held if g.last_written is None else g.last_written
+            held, held_stamp, g.held_source, cause, g.ref_stamp = _gate(
+                ctx, bus, msg, g.held, g.held_stamp, g.held_source, g.cause, sent, g.ref_stamp, v_max,
+                goal_period, timeout_ns * 1e-9)
             g.held, g.held_stamp, g.cause = held, held_stamp, cause
             if held != g.last_written:
                 try:
@@ -263,19 +267,21 @@ def run(ctx) -> None:
         reading = bus.hold()
         held = list(reading.ticks)          # Goal Position ticks written every cycle
         held_stamp: int | None = None       # stamp of the goal behind ``held`` (None: a hold)
+        ref_stamp: int | None = None        # stamp of the last goal considered, applied or refused (step limit)
         cause = "start"                     # why the service holds: start, estop, fault, '' (following)
         pending_hold = False                # take the present positions as the goal at the next cycle
         torque = want_torque = True
         failures = 0
         estop_raised = False
         faulted: dict[int, int] = {}        # motor ID -> Hardware Error Status, latched until rebooted
+        anchors: dict[int, int] = {}        # motor ID -> position before its first reboot (until one passes)
         reboot_due = False
         rate = Rate(period)
         written_ns = None
         written_stamp = -1                  # the goal stamp behind written_ns
         last_written: list | None = None    # Goal Position ticks last written
         read_at = -math.inf                 # event-driven: when the next read falls due (monotonic s)
-        g.held, g.held_stamp, g.cause = held, held_stamp, cause
+        g.held, g.held_stamp, g.cause, g.ref_stamp = held, held_stamp, cause, ref_stamp
         log.info("winch bus up on %s: ids %s, %.0f Hz%s, max goal step %.2f mm per goal period; Fast Sync Read "
                  "%s", port, w.ids, cfg["rate_hz"], " and at each new goal" if event_driven else "",
                  1e3 * max_goal_step_m(v_max, goal_period), bus.fast_sync_read_note)
@@ -284,6 +290,7 @@ def run(ctx) -> None:
         while not ctx.stop.is_set():
             with bus_lock:                      # the goal's receiving thread writes only when free
                 held, held_stamp, cause, held_source = g.held, g.held_stamp, g.cause, g.held_source
+                ref_stamp = g.ref_stamp
                 last_written, written_stamp, written_ns = g.last_written, g.written_stamp, g.written_ns
                 written_source = g.written_source
                 t_cycle = time.monotonic()
@@ -294,6 +301,7 @@ def run(ctx) -> None:
                 fresh = msg is not None and abs(now - msg.stamp_ns) <= timeout_ns
                 if estop_seen.is_set() or ctx.estop.is_set():
                     estop_seen.clear()       # an engage-release pair between two cycles still holds once
+                    ref_stamp = None         # the first goal after the release: one period's step
                     if cause != "estop":
                         # keep the goals last applied: the winches are holding the robot there, so no goal
                         # steps (the present positions differ from them by the servo error under load)
@@ -304,21 +312,29 @@ def run(ctx) -> None:
                 elif faulted:
                     # the e-stop raised for the fault was released: the operator acknowledges it
                     reboot_due = True
+                    ref_stamp = None
                     if fresh:
                         ctx.count("goal_refused_fault")
                 elif msg is None:
                     ctx.count("goal_missing")
+                    ref_stamp = None
                 elif not fresh:
                     ctx.count("goal_stale")
+                    ref_stamp = None
                 elif msg.mode == "hold":
                     ctx.count("goal_hold")
+                    ref_stamp = None
                 elif msg.mode == "torque_off":
                     want_torque = False
+                    ref_stamp = None
                 elif not torque:
                     want_torque, pending_hold = True, True   # torque back on where the cables are
-                elif msg.stamp_ns != held_stamp:
-                    held, held_stamp, held_source, cause = _gate(ctx, bus, msg, held, held_stamp, held_source,
-                                                                 cause, v_max, goal_period, timeout_ns * 1e-9)
+                    ref_stamp = None
+                elif msg.stamp_ns not in (held_stamp, ref_stamp):
+                    sent = held if last_written is None else last_written
+                    held, held_stamp, held_source, cause, ref_stamp = _gate(
+                        ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, v_max, goal_period,
+                        timeout_ns * 1e-9)
                 # ---- one bus cycle ---------------------------------------------------------------------
                 t0 = time.perf_counter()
                 fault = reading = None
@@ -327,7 +343,7 @@ def run(ctx) -> None:
                         reboot_due = False
                         held = list(held)
                         try:
-                            _reboot_motors(ctx, bus, faulted, held)
+                            _reboot_motors(ctx, bus, faulted, held, anchors)
                         except (BusError, DeviceFault) as exc:
                             # never again by itself: the operator sees it and releases the e-stop to retry
                             ctx.count("reboot_failures")
@@ -339,6 +355,7 @@ def run(ctx) -> None:
                         ctx.publish_status()
                     if pending_hold:
                         held, held_stamp, held_source = list(_read_any(bus).ticks), None, None
+                        ref_stamp = None
                         pending_hold = False
                     if want_torque != torque:
                         bus.write_ticks(held)
@@ -392,6 +409,7 @@ def run(ctx) -> None:
                         first = not faulted
                         faulted.update(new)
                         held_stamp, held_source, cause = None, None, "fault"    # keep ``held``: the last goals
+                        ref_stamp = None
                         ctx.count("hw_faults")
                         for i, b in new.items():
                             ctx.counters[f"fault_id{i}"] = int(b)
@@ -408,12 +426,13 @@ def run(ctx) -> None:
                     state_pub.put(stamp_ns=reading.stamp_ns, position_m=reading.l2,
                                   velocity_mps=reading.velocity_mps, current_A=reading.current_A,
                                   error_bits=[int(b) for b in reading.error_bits],
-                                  torque=bool(torque and not any(reading.error_bits)),
+                                  torque=bool(torque and not any(reading.error_bits) and not faulted),
                                   goal_stamp_ns=held_stamp, written_ns=written_ns, goal_source_ns=written_source)
                     ctx.count("cycles")
                     if ctx.counters["cycles"] % STATS_EVERY == 0:
                         _update_counters(ctx, bus, stats, rate)
                 g.held, g.held_stamp, g.cause, g.held_source = held, held_stamp, cause, held_source
+                g.ref_stamp = ref_stamp
                 g.last_written, g.written_stamp, g.written_ns = last_written, written_stamp, written_ns
                 g.written_source, g.read_at = written_source, read_at
                 # a goal may be written on receipt only while following, with nothing else for the loop to do
@@ -442,13 +461,14 @@ def run(ctx) -> None:
 class _Shared:
     """The loop's goal state, shared with the goal's receiving thread under the bus lock (event-driven)."""
 
-    __slots__ = ("held", "held_stamp", "held_source", "cause", "last_written", "written_stamp", "written_ns",
-                 "written_source", "read_at", "read_now", "fast")
+    __slots__ = ("held", "held_stamp", "held_source", "ref_stamp", "cause", "last_written", "written_stamp",
+                 "written_ns", "written_source", "read_at", "read_now", "fast")
 
     def __init__(self):
         self.held: list = []
         self.held_stamp: int | None = None
         self.held_source: int | None = None      # source_ns of the goal behind ``held``
+        self.ref_stamp: int | None = None        # stamp of the last goal considered (see _gate)
         self.written_source: int | None = None   # source_ns of the goal behind ``written_ns``
         self.cause = "start"
         self.last_written: list | None = None
@@ -459,14 +479,16 @@ class _Shared:
         self.fast = False
 
 
-def _reboot_motors(ctx, bus, faulted: dict, held: list) -> None:
+def _reboot_motors(ctx, bus, faulted: dict, held: list, anchors: dict | None = None) -> None:
     """Reboot the motors in ``faulted`` and bring each back holding where it is.
 
     The reboot itself is :meth:`stack.devices.dynamixel.WinchBus.reboot` (hardware error cleared, gains
     and watchdog rewritten, Goal Position = Present Position), with the torque left off until this
     service's check passes: a motor whose position after the reboot is more than half a turn from the one
     before (a lost multi-turn count: the cable's zero is no longer known) keeps its torque off (the brake
-    holds) and stays faulted. ``held`` (the goals written every cycle) and ``faulted`` are updated in
+    holds) and stays faulted. "Before" is the position before the motor's *first* reboot attempt, kept in
+    ``anchors`` (motor ID -> pulses) until an attempt passes: a second release of the e-stop reboots it
+    again but compares with that first position, not with the readings taken after the failed attempt. ``held`` (the goals written every cycle) and ``faulted`` are updated in
     place motor by motor, so a failure on one motor loses nothing of the others.
 
     Raises
@@ -482,10 +504,17 @@ def _reboot_motors(ctx, bus, faulted: dict, held: list) -> None:
         before, present = bus.reboot(dxl_id, wait_s=REBOOT_WAIT_S, poll_s=REBOOT_POLL_S, torque=False)
         ctx.count("reboots")
         held[k] = present                # the goal it holds now, whatever follows
+        if anchors is not None:
+            if dxl_id in anchors:
+                before = anchors[dxl_id]
+            elif before is not None:
+                anchors[dxl_id] = before
         if before is not None and abs(present - before) > half_turn:
             raise DeviceFault(f"motor {dxl_id}: position {present} after the reboot, {before} before "
                               f"(multi-turn count lost?): torque left off, re-home the winch")
         bus.set_motor_torque(dxl_id, True)
+        if anchors is not None:
+            anchors.pop(dxl_id, None)
         bits = faulted.pop(dxl_id)
         ctx.counters.pop(f"fault_id{dxl_id}", None)
         ctx.log.warning("motor %d rebooted (hardware error 0x%02x cleared); holding at %d pulses (%+.1f mm)",
@@ -502,20 +531,33 @@ def _read_any(bus):
         return exc.reading
 
 
-def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, v_max, period, timeout_s):
+def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, v_max, period, timeout_s):
     """Apply a fresh position goal if it is valid and within the step limit (clamped to it when a little
-    beyond): ``(ticks, stamp, source, cause)`` of the goal now held, its provenance going with it; else
-    those of ``held`` unchanged."""
+    beyond): ``(ticks, stamp, source, cause, ref_stamp)`` of the goal now held, its provenance going with
+    it; else those of ``held`` unchanged.
+
+    The step is measured from ``sent``, the goal the motors were last sent (a goal held but not written,
+    its write having failed, does not count), over the time since ``ref_stamp``, the stamp of the last goal
+    considered (None after a hold: one period). The returned ``ref_stamp`` is this goal's, refused or not,
+    so a stream of wrong goals stays refused instead of earning a larger step with each refusal. A goal
+    not newer than ``ref_stamp`` is dropped (``goal_out_of_order``), unless it is older by more than the
+    timeout (a clock stepped back, a restarted publisher): it is then taken as the first after a hold."""
+    if ref_stamp is not None and msg.stamp_ns <= ref_stamp:
+        if ref_stamp - msg.stamp_ns <= timeout_s * 1e9:
+            ctx.count("goal_out_of_order")
+            return held, held_stamp, held_source, cause, ref_stamp
+        ref_stamp = None     # far older: the publisher's clock stepped back, or a new publisher; one period
+    ref = msg.stamp_ns
     try:
         target = bus.l2_to_ticks(msg.l2)
     except ValueError as exc:
         ctx.count("goal_invalid")
         ctx.log.warning("goal refused: %s", exc)
-        return held, held_stamp, held_source, cause
+        return held, held_stamp, held_source, cause, ref
     # eq. (16) is linear with a unit direction: the length step is the largest tick step's (both one per
-    # motor: ``held`` comes from the bus, ``target`` from l2_to_ticks, which checks the shape)
-    step = bus.m_per_tick * max(abs(a - b) for a, b in zip(target, held))
-    dt = None if held_stamp is None else (msg.stamp_ns - held_stamp) * 1e-9
+    # motor: ``sent`` comes from the bus, ``target`` from l2_to_ticks, which checks the shape)
+    step = bus.m_per_tick * max(abs(a - b) for a, b in zip(target, sent))
+    dt = None if ref_stamp is None else (msg.stamp_ns - ref_stamp) * 1e-9
     limit = max_goal_step_m(v_max, period, dt, timeout_s)
     if step > JUMP_FACTOR * limit:
         # far beyond what the winches can do: a wrong goal (bad zero, wrong robot, a bug), refused
@@ -524,17 +566,17 @@ def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, v_max, period, ti
         if n & (n - 1) == 0:
             ctx.log.warning("goal refused (#%d): step %.1f mm > %.1f mm", n, 1e3 * step,
                             1e3 * JUMP_FACTOR * limit)
-        return held, held_stamp, held_source, cause
+        return held, held_stamp, held_source, cause, ref
     if step > limit:
         # a little faster than the winches: move towards it at the limit (refusing it would leave
         # every later goal of a ramp further away, and the robot stuck)
         ctx.count("goal_clamped")
-        held_l2 = bus.ticks_to_l2(held)
-        l2 = held_l2 + (bus.ticks_to_l2(target) - held_l2) * (limit / step)
+        sent_l2 = bus.ticks_to_l2(sent)
+        l2 = sent_l2 + (bus.ticks_to_l2(target) - sent_l2) * (limit / step)
         ctx.count("goals_applied")
-        return bus.l2_to_ticks(l2), msg.stamp_ns, msg.source_ns, ""
+        return bus.l2_to_ticks(l2), msg.stamp_ns, msg.source_ns, "", ref
     ctx.count("goals_applied")
-    return target, msg.stamp_ns, msg.source_ns, ""
+    return target, msg.stamp_ns, msg.source_ns, "", ref
 
 
 def _update_counters(ctx, bus, stats, rate) -> None:

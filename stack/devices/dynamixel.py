@@ -413,9 +413,10 @@ class WinchBus:
     def _transact(self, what: str, dxl_id: int | None, fn: Callable[[], tuple[int, int, object]]) -> object:
         """Run ``fn`` -> (comm result, ERR byte, value) with retries; return the value.
 
-        Communication failures (timeout, corrupt status, device-reported instruction CRC error) are
-        retried ``self.retries`` times and counted; then `BusError`. A protocol error number in the
-        ERR byte raises `DeviceFault` at once. The alert bit is left to the caller.
+        Communication failures (timeout, corrupt status, device-reported instruction CRC error, an error
+        of the port itself: an I/O error, the adapter unplugged) are retried ``self.retries`` times and
+        counted; then `BusError`. A protocol error number in the ERR byte raises `DeviceFault` at once.
+        The alert bit is left to the caller.
         """
         sdk = self._sdk
         attempts = self.retries + 1
@@ -423,7 +424,14 @@ class WinchBus:
         for attempt in range(attempts):
             if attempt:
                 self.counters.retries += 1
-            result, error, value = fn()
+            try:
+                result, error, value = fn()
+            except OSError as exc:          # serial.SerialException is one: the port failed, not a motor
+                # the SDK leaves its port marked busy when an exception crosses a transaction: every later
+                # packet (the exit policy's included) would fail as "port in use"
+                self._port.is_using = False
+                reason = f"port error: {exc}"
+                continue
             if result == sdk.COMM_SUCCESS and (error & _ERR_NUMBER_MASK) != _ERR_CRC:
                 if error & _ERR_NUMBER_MASK:
                     raise DeviceFault(f"motor {dxl_id}: {what}: {self._ph.getRxPacketError(error)}")

@@ -358,3 +358,124 @@ def test_reboot_policy_keeps_torque_off_after_a_lost_turn_count_and_loses_no_goa
     assert held == [104, 20, 3100]                    # both re-based where they are: no stale goal
     assert bus.torque_on == [(1, True)]               # only the motor that passed gets its torque back
     assert faulted == {3: 0x20} and counters["reboots"] == 2
+
+
+class _GateBus:
+    """The conversions of WinchBus for the step gate: l2 = 1 m + ticks * M_PER_TICK."""
+
+    m_per_tick = M_PER_TICK
+
+    def l2_to_ticks(self, l2):
+        return [round((float(x) - 1.0) / M_PER_TICK) for x in l2]
+
+    def ticks_to_l2(self, ticks):
+        return np.array([1.0 + M_PER_TICK * t for t in ticks])
+
+
+def _gate_ctx():
+    from types import SimpleNamespace
+
+    counters = {}
+    return SimpleNamespace(counters=counters, count=lambda n: counters.__setitem__(n, counters.get(n, 0) + 1),
+                           log=SimpleNamespace(warning=lambda *a: None))
+
+
+V_MAX, GOAL_PERIOD, TIMEOUT = 0.242, 0.002, 0.050
+"""PiSaRo2's no-load cable speed (m/s), the event-driven goal period and the goal timeout (s)."""
+
+
+def _goal(stamp_ns, l2):
+    from types import SimpleNamespace
+    return SimpleNamespace(stamp_ns=int(stamp_ns), l2=list(l2), source_ns=None)
+
+
+def test_a_stream_of_wrong_goals_stays_refused():
+    from services.winch import _gate
+
+    ctx, bus = _gate_ctx(), _GateBus()
+    held = [0, 0, 0]
+    stamp, ref = None, 1_000_000_000
+    wrong = [1.05, 1.0, 1.0]       # 50 mm off (a bad zero): a goal every 2 ms for 0.2 s
+    for k in range(1, 101):
+        held, stamp, _src, cause, ref = _gate(ctx, bus, _goal(1_000_000_000 + k * 2_000_000, wrong), held, stamp,
+                                              None, "", held, ref, V_MAX, GOAL_PERIOD, TIMEOUT)
+        assert held == [0, 0, 0], f"goal {k} moved the winch"
+    assert ctx.counters["goal_jump"] == 100 and "goals_applied" not in ctx.counters
+
+
+def test_a_gap_in_the_goals_still_allows_the_motion_it_spans():
+    from services.winch import _gate, max_goal_step_m
+
+    ctx, bus = _gate_ctx(), _GateBus()
+    t0 = 1_000_000_000
+    # the last goal considered 30 ms ago: 10 mm now is within 2 v_max 30 ms (14.5 mm), applied whole
+    target = [1.010, 1.0, 1.0]
+    held, stamp, _src, cause, ref = _gate(ctx, bus, _goal(t0 + 30_000_000, target), [0, 0, 0], t0, None, "",
+                                          [0, 0, 0], t0, V_MAX, GOAL_PERIOD, TIMEOUT)
+    assert held == bus.l2_to_ticks(target) and cause == "" and ref == t0 + 30_000_000
+    # after a hold (no reference) the same goal gets one goal period's step: refused as a jump
+    assert 0.010 > 5 * max_goal_step_m(V_MAX, GOAL_PERIOD)
+    held2, *_ = _gate(ctx, bus, _goal(t0 + 30_000_000, target), [0, 0, 0], None, None, "hold", [0, 0, 0], None,
+                      V_MAX, GOAL_PERIOD, TIMEOUT)
+    assert held2 == [0, 0, 0] and ctx.counters["goal_jump"] == 1
+
+
+def test_the_step_is_measured_from_the_goal_the_motors_were_sent():
+    from services.winch import _gate, max_goal_step_m
+
+    ctx, bus = _gate_ctx(), _GateBus()
+    t0 = 1_000_000_000
+    sent = [0, 0, 0]
+    held = bus.l2_to_ticks([1.002, 1.0, 1.0])    # 2 mm ahead of the motors: its write failed
+    nxt = [1.0024, 1.0, 1.0]                      # 0.4 mm beyond ``held``, 2.4 mm beyond what the motors have
+    out, *_ = _gate(ctx, bus, _goal(t0 + 2_000_000, nxt), held, t0, None, "", sent, t0, V_MAX, GOAL_PERIOD,
+                    TIMEOUT)
+    step = M_PER_TICK * max(abs(a - b) for a, b in zip(out, sent))
+    assert ctx.counters["goal_clamped"] == 1
+    assert step <= max_goal_step_m(V_MAX, GOAL_PERIOD) + M_PER_TICK      # one goal period's step from the bus
+
+
+def test_older_goals_are_dropped_unless_the_clock_stepped_back():
+    from services.winch import _gate
+
+    ctx, bus = _gate_ctx(), _GateBus()
+    t0 = 1_000_000_000
+    near = [1.0005, 1.0, 1.0]
+    out = _gate(ctx, bus, _goal(t0 - 1_000_000, near), [0, 0, 0], t0, None, "", [0, 0, 0], t0, V_MAX,
+                GOAL_PERIOD, TIMEOUT)
+    assert out[0] == [0, 0, 0] and out[4] == t0 and ctx.counters["goal_out_of_order"] == 1
+    # 1 s older than the last goal: a clock step back (or a restarted publisher), taken as after a hold
+    out = _gate(ctx, bus, _goal(t0 - 1_000_000_000, near), [0, 0, 0], t0, None, "", [0, 0, 0], t0, V_MAX,
+                GOAL_PERIOD, TIMEOUT)
+    assert out[0] == bus.l2_to_ticks(near) and out[4] == t0 - 1_000_000_000
+    assert ctx.counters["goal_out_of_order"] == 1
+
+
+def test_a_second_release_compares_with_the_position_before_the_first_reboot():
+    from services.winch import _reboot_motors
+    from stack.errors import DeviceFault
+
+    class Bus:
+        ids, pulses_per_rev = (1, 2, 3), 4096
+
+        def __init__(self):
+            self.torque_on, self.last = [], {3: 100}
+
+        def reboot(self, dxl_id, wait_s, poll_s, torque):
+            before = self.last[dxl_id]
+            self.last[dxl_id] = 3100       # the motor keeps coming back a lost turn away; later reads say so
+            return before, 3100
+
+        def set_motor_torque(self, dxl_id, on):
+            self.torque_on.append((dxl_id, on))
+
+    ctx = _gate_ctx()
+    ctx.log.warning = lambda *a: None
+    bus, held, faulted, anchors = Bus(), [0, 0, 0], {3: 0x20}, {}
+    with pytest.raises(DeviceFault, match="motor 3"):
+        _reboot_motors(ctx, bus, faulted, held, anchors)
+    assert anchors == {3: 100}
+    # the e-stop released again: the reading before this reboot is 3100, but the first position counts
+    with pytest.raises(DeviceFault, match="3100 after the reboot, 100 before"):
+        _reboot_motors(ctx, bus, faulted, held, anchors)
+    assert bus.torque_on == [] and faulted == {3: 0x20} and anchors == {3: 100}

@@ -196,6 +196,31 @@ def test_no_reply_is_a_bus_error_after_the_retries(bus, fresh):
     assert bus.counters.timeouts == 2
 
 
+def test_a_port_error_is_a_bus_error_and_leaves_the_port_usable(bus, fresh, monkeypatch):
+    import serial
+
+    port = bus._port
+    real = port.readPort
+    fails = {"left": 1}
+
+    def flaky(length):
+        if fails["left"]:
+            fails["left"] -= 1
+            raise serial.SerialException("read failed: [Errno 5] Input/output error")
+        return real(length)
+
+    monkeypatch.setattr(port, "readPort", flaky)
+    bus.retries = 2
+    first = bus.read()                      # one failed attempt, retried
+    assert bus.counters.retries == 1 and len(first.ticks) == len(IDS)
+    fails["left"] = 10**6                   # the adapter gone: every attempt fails
+    with pytest.raises(BusError, match="port error: read failed"):
+        bus.read()
+    assert port.is_using is False           # the SDK's busy flag reset: later packets are not refused
+    fails["left"] = 0
+    assert bus.read().ticks == first.ticks  # the port back: reads work again
+
+
 def test_fast_sync_read_is_one_status_packet_with_the_same_reading(bus, fresh):
     goal = np.array(ZERO) + np.array([0.002, -0.001, 0.003])
     sent = bus.write(goal)
