@@ -500,8 +500,15 @@ def _reboot_motors(ctx, bus, faulted: dict, held: list, anchors: dict | None = N
     """
     half_turn = bus.pulses_per_rev // 2
     for dxl_id in list(faulted):
+        if ctx.estop.is_set():
+            # engaged again while rebooting: the motors left stay faulted (torque off), the next release
+            # goes on with them
+            ctx.log.warning("e-stop during the reboot: motor(s) %s left faulted", sorted(faulted))
+            return
+        ctx.watchdog()                   # a reboot takes up to REBOOT_WAIT_S a motor
         k = bus.ids.index(dxl_id)
-        before, present = bus.reboot(dxl_id, wait_s=REBOOT_WAIT_S, poll_s=REBOOT_POLL_S, torque=False)
+        before, present = bus.reboot(dxl_id, wait_s=REBOOT_WAIT_S, poll_s=REBOOT_POLL_S, torque=False,
+                                     on_wait=ctx.watchdog)
         ctx.count("reboots")
         held[k] = present                # the goal it holds now, whatever follows
         if anchors is not None:
@@ -512,6 +519,9 @@ def _reboot_motors(ctx, bus, faulted: dict, held: list, anchors: dict | None = N
         if before is not None and abs(present - before) > half_turn:
             raise DeviceFault(f"motor {dxl_id}: position {present} after the reboot, {before} before "
                               f"(multi-turn count lost?): torque left off, re-home the winch")
+        if ctx.estop.is_set():           # engaged during this motor's reboot: its torque stays off
+            ctx.log.warning("e-stop during the reboot: motor(s) %s left faulted", sorted(faulted))
+            return
         bus.set_motor_torque(dxl_id, True)
         if anchors is not None:
             anchors.pop(dxl_id, None)

@@ -511,7 +511,7 @@ class WinchBus:
         return max(1, min(127, math.ceil(float(self._watchdog_s) / xm430.BUS_WATCHDOG_S_PER_UNIT)))
 
     def reboot(self, dxl_id: int, wait_s: float = 2.0, poll_s: float = 0.02,
-               torque: bool | None = None) -> tuple[int | None, int]:
+               torque: bool | None = None, on_wait: Callable[[], object] | None = None) -> tuple[int | None, int]:
         """Reboot one motor (clears its Hardware Error Status) and bring it back holding where it is.
 
         The XM430 restarts with its RAM defaults (e-Manual "Reboot": torque off, default gains, Goal
@@ -520,6 +520,7 @@ class WinchBus:
         again, its Goal Position set to its Present Position and its torque turned on if ``torque`` says so
         (None: as the rest of the bus). The other motors are not touched. A caller that first checks
         where the motor came back passes ``torque=False`` and then calls :meth:`set_motor_torque`.
+        ``on_wait`` is called at each ping while the motor restarts (a service's watchdog keep-alive).
 
         Returns
         -------
@@ -548,6 +549,8 @@ class WinchBus:
                 break
             if time.monotonic() > deadline:
                 raise BusError(f"motor {dxl_id}: no answer {wait_s:g} s after its reboot")
+            if on_wait is not None:
+                on_wait()
             time.sleep(poll_s)
         for name, value in self._gains:
             if value is not None:

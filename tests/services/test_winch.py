@@ -341,16 +341,18 @@ def test_reboot_policy_keeps_torque_off_after_a_lost_turn_count_and_loses_no_goa
         def __init__(self, after):
             self.after, self.torque_on = after, []
 
-        def reboot(self, dxl_id, wait_s, poll_s, torque):
+        def reboot(self, dxl_id, wait_s, poll_s, torque, on_wait=None):
             assert torque is False                      # never on before the check
+            on_wait()                                   # the service's watchdog is fed while it waits
             return 100, self.after[dxl_id]
 
         def set_motor_torque(self, dxl_id, on):
             self.torque_on.append((dxl_id, on))
 
-    counters = {}
+    counters, pings = {}, []
     ctx = SimpleNamespace(count=lambda n: counters.__setitem__(n, counters.get(n, 0) + 1), counters={},
-                          log=SimpleNamespace(warning=lambda *a: None))
+                          log=SimpleNamespace(warning=lambda *a: None), estop=threading.Event(),
+                          watchdog=lambda: pings.append(1))
     held, faulted = [10, 20, 30], {1: 0x20, 3: 0x20}
     bus = Bus({1: 104, 3: 100 + 3000})               # motor 3 came back 3000 pulses away (> half a turn)
     with pytest.raises(DeviceFault, match="motor 3.*torque left off"):
@@ -358,6 +360,36 @@ def test_reboot_policy_keeps_torque_off_after_a_lost_turn_count_and_loses_no_goa
     assert held == [104, 20, 3100]                    # both re-based where they are: no stale goal
     assert bus.torque_on == [(1, True)]               # only the motor that passed gets its torque back
     assert faulted == {3: 0x20} and counters["reboots"] == 2
+    assert len(pings) >= 4                            # before each motor and during each wait
+
+
+def test_an_estop_during_the_reboot_leaves_the_other_motors_faulted():
+    from types import SimpleNamespace
+
+    from services.winch import _reboot_motors
+
+    estop = threading.Event()
+
+    class Bus:
+        ids, pulses_per_rev = (1, 2, 3), 4096
+
+        def __init__(self):
+            self.rebooted, self.torque_on = [], []
+
+        def reboot(self, dxl_id, wait_s, poll_s, torque, on_wait=None):
+            self.rebooted.append(dxl_id)
+            estop.set()                                 # pressed while motor 1 restarts
+            return 100, 100
+
+        def set_motor_torque(self, dxl_id, on):
+            self.torque_on.append((dxl_id, on))
+
+    ctx = SimpleNamespace(count=lambda n: None, counters={}, log=SimpleNamespace(warning=lambda *a: None),
+                          estop=estop, watchdog=lambda: None)
+    bus, held, faulted = Bus(), [0, 0, 0], {1: 0x20, 2: 0x20}
+    _reboot_motors(ctx, bus, faulted, held, {})
+    assert bus.rebooted == [1] and bus.torque_on == []      # no torque back, motor 2 not touched
+    assert faulted == {1: 0x20, 2: 0x20}
 
 
 class _GateBus:
@@ -461,7 +493,7 @@ def test_a_second_release_compares_with_the_position_before_the_first_reboot():
         def __init__(self):
             self.torque_on, self.last = [], {3: 100}
 
-        def reboot(self, dxl_id, wait_s, poll_s, torque):
+        def reboot(self, dxl_id, wait_s, poll_s, torque, on_wait=None):
             before = self.last[dxl_id]
             self.last[dxl_id] = 3100       # the motor keeps coming back a lost turn away; later reads say so
             return before, 3100
@@ -470,7 +502,7 @@ def test_a_second_release_compares_with_the_position_before_the_first_reboot():
             self.torque_on.append((dxl_id, on))
 
     ctx = _gate_ctx()
-    ctx.log.warning = lambda *a: None
+    ctx.estop, ctx.watchdog = threading.Event(), lambda: None
     bus, held, faulted, anchors = Bus(), [0, 0, 0], {3: 0x20}, {}
     with pytest.raises(DeviceFault, match="motor 3"):
         _reboot_motors(ctx, bus, faulted, held, anchors)
