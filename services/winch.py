@@ -29,8 +29,9 @@ written it (``reads_after_goal``), or alone when no goal came within one and a h
 most half a bus period; ``reads_alone``). So a goal never waits on the bus behind a read sent just
 before it. The step limit is a goal period's worth (the camera frame period) instead of a bus cycle's.
 
-A failed bus cycle is retried on the next one; after `MAX_BUS_FAILURES` consecutive failures the
-service raises the e-stop.
+A failed bus cycle (no answer, corrupt replies after the retries, a port error, or a motor answering
+every instruction with a protocol error) is retried on the next one; after `MAX_BUS_FAILURES`
+consecutive failures the service raises the e-stop.
 
 Hardware errors (XM430 Hardware Error Status, e.g. 0x20 overload): the motor has shut down (torque off
 until a Reboot instruction, e-Manual "Shutdown"). The service then
@@ -399,8 +400,14 @@ def run(ctx) -> None:
                         ctx.raise_estop(f"winch bus: {failures} failed cycles: {exc}")
                         estop_raised = True
                 except DeviceFault as exc:
+                    # a motor refusing every instruction (a protocol error each cycle) is as bad as no answer
+                    failures += 1
                     ctx.count("device_errors")
-                    log.warning("device error: %s", exc)
+                    if failures & (failures - 1) == 0:
+                        log.warning("device error (%d in a row): %s", failures, exc)
+                    if failures >= MAX_BUS_FAILURES and not estop_raised:
+                        ctx.raise_estop(f"winch bus: {failures} failed cycles: {exc}")
+                        estop_raised = True
                 stats.add(time.perf_counter() - t0)
                 if reading is not None:
                     failures, estop_raised = 0, False

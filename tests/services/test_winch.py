@@ -261,6 +261,24 @@ def test_bus_failures_raise_the_estop_and_the_service_recovers(stack):
         estops.close()
 
 
+def test_a_motor_refusing_every_instruction_raises_the_estop(stack):
+    estops = transport.Latest(stack.session, messages.estop(stack.robot.name), messages.ESTOP)
+    try:
+        errors0 = stack.counter("device_errors")
+        stack.emulator.command("set_fault", id=2, name="error_status", value=7)   # an access error, always
+        raised = estops.wait_until(lambda: estops.get() is not None and estops.get().source == "winch"
+                                   and "failed cycles" in estops.get().reason
+                                   and "motor 2" in estops.get().reason, WAIT_S)
+        assert raised, (estops.get(), stack.log())
+        assert stack.wait_counter("device_errors", errors0 + 4) >= errors0 + 5
+        stack.emulator.command("set_fault", id=2, name="error_status", value=0)
+        assert stack.state.wait_new(WAIT_S) is not None  # state flows again on the next good cycle
+        stack.estop.put(source="test", reason="release", engaged=False)
+    finally:
+        stack.emulator.command("set_fault", id=2, name="error_status", value=0)
+        estops.close()
+
+
 def test_sigterm_exits_zero_and_leaves_torque_on(stack):
     """Goals keep coming while the service stops (the event-driven one writes them on their receiving
     thread): the exit policy still applies, and nothing fails on the way out."""
