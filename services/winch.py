@@ -217,7 +217,7 @@ def run(ctx) -> None:
                     or msg.stamp_ns in (g.held_stamp, g.ref_stamp) or abs(now_ns() - msg.stamp_ns) > timeout_ns):
                 wake.set()
                 return
-            sent = g.held if g.last_written is None else g.last_written
+            sent = list(bus.goal_ticks)          # what the motors were last sent, as the driver keeps it
             held, held_stamp, g.held_source, cause, g.ref_stamp = _gate(
                 ctx, bus, msg, g.held, g.held_stamp, g.held_source, g.cause, sent, g.ref_stamp, v_max,
                 goal_period, timeout_ns * 1e-9)
@@ -332,7 +332,7 @@ def run(ctx) -> None:
                     want_torque, pending_hold = True, True   # torque back on where the cables are
                     ref_stamp = None
                 elif msg.stamp_ns not in (held_stamp, ref_stamp):
-                    sent = held if last_written is None else last_written
+                    sent = list(bus.goal_ticks)  # what the motors were last sent (a reboot sets it too)
                     held, held_stamp, held_source, cause, ref_stamp = _gate(
                         ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, v_max, goal_period,
                         timeout_ns * 1e-9)
@@ -514,15 +514,17 @@ def _reboot_motors(ctx, bus, faulted: dict, held: list, anchors: dict | None = N
             return
         ctx.watchdog()                   # a reboot takes up to REBOOT_WAIT_S a motor
         k = bus.ids.index(dxl_id)
+        if anchors is not None and dxl_id not in anchors:
+            # where it was before any attempt, kept before this one starts: an attempt that fails half-way
+            # (no answer in time) must not leave the next to compare with readings taken after the reboot
+            last = getattr(bus, "last", None)
+            anchors[dxl_id] = int(last.ticks[k]) if last is not None else int(held[k])
         before, present = bus.reboot(dxl_id, wait_s=REBOOT_WAIT_S, poll_s=REBOOT_POLL_S, torque=False,
                                      on_wait=ctx.watchdog)
         ctx.count("reboots")
         held[k] = present                # the goal it holds now, whatever follows
         if anchors is not None:
-            if dxl_id in anchors:
-                before = anchors[dxl_id]
-            elif before is not None:
-                anchors[dxl_id] = before
+            before = anchors[dxl_id]
         if before is not None and abs(present - before) > half_turn:
             raise DeviceFault(f"motor {dxl_id}: position {present} after the reboot, {before} before "
                               f"(multi-turn count lost?): torque left off, re-home the winch")

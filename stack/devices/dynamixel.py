@@ -544,7 +544,11 @@ class WinchBus:
         self._transact("reboot", dxl_id, once)
         deadline = time.monotonic() + float(wait_s)
         while True:
-            _model, result, _error = self._ph.ping(self._port, dxl_id)
+            try:
+                _model, result, _error = self._ph.ping(self._port, dxl_id)
+            except OSError:                 # the port failed while the motor restarts: as no answer yet
+                self._port.is_using = False
+                result = sdk.COMM_RX_TIMEOUT
             if result == sdk.COMM_SUCCESS:
                 break
             if time.monotonic() > deadline:

@@ -203,6 +203,19 @@ def test_jump_is_refused_and_held(stack):
     np.testing.assert_allclose(msg.position_m, here, atol=M_PER_TICK)
 
 
+def test_after_a_pause_the_first_goal_gets_one_period_of_step(stack):
+    """Goals stopped (the service holds): the next one is judged on one goal period's step, not on the
+    time since the goal before the pause (which would allow 24 mm): 15 mm is a jump, refused."""
+    here = stack.follow(stack.position())
+    stale0 = stack.counter("goal_stale")
+    stack.wait_counter("goal_stale", stale0)
+    jumps0 = stack.counter("goal_jump")
+    stack.send(here + np.array([0.015, 0.0, 0.0]))          # one goal, 15 mm away
+    stack.wait_counter("goal_jump", jumps0)
+    msg = stack.states_after(5)
+    np.testing.assert_allclose(msg.position_m, here, atol=M_PER_TICK)
+
+
 def test_fast_goal_is_clamped_to_the_winch_speed(stack):
     here = stack.follow(stack.position())
     clamped0 = stack.counter("goal_clamped")
@@ -503,17 +516,20 @@ def test_older_goals_are_dropped_unless_the_clock_stepped_back():
 
 def test_a_second_release_compares_with_the_position_before_the_first_reboot():
     from services.winch import _reboot_motors
-    from stack.errors import DeviceFault
+    from stack.errors import BusError, DeviceFault
 
     class Bus:
         ids, pulses_per_rev = (1, 2, 3), 4096
 
         def __init__(self):
-            self.torque_on, self.last = [], {3: 100}
+            self.torque_on, self.pos, self.attempts = [], {3: 100}, 0
 
         def reboot(self, dxl_id, wait_s, poll_s, torque, on_wait=None):
-            before = self.last[dxl_id]
-            self.last[dxl_id] = 3100       # the motor keeps coming back a lost turn away; later reads say so
+            self.attempts += 1
+            before = self.pos[dxl_id]
+            self.pos[dxl_id] = 3100        # the motor keeps coming back a lost turn away; later reads say so
+            if self.attempts == 1:
+                raise BusError(f"motor {dxl_id}: no answer 2 s after its reboot")   # failed half-way
             return before, 3100
 
         def set_motor_torque(self, dxl_id, on):
@@ -521,11 +537,13 @@ def test_a_second_release_compares_with_the_position_before_the_first_reboot():
 
     ctx = _gate_ctx()
     ctx.estop, ctx.watchdog = threading.Event(), lambda: None
-    bus, held, faulted, anchors = Bus(), [0, 0, 0], {3: 0x20}, {}
-    with pytest.raises(DeviceFault, match="motor 3"):
+    bus, held, faulted, anchors = Bus(), [0, 0, 100], {3: 0x20}, {}
+    with pytest.raises(BusError, match="no answer"):           # the first attempt fails half-way
         _reboot_motors(ctx, bus, faulted, held, anchors)
-    assert anchors == {3: 100}
-    # the e-stop released again: the reading before this reboot is 3100, but the first position counts
+    assert anchors == {3: 100}                                  # kept before the attempt started
+    # released again: the reading before this reboot is 3100 (taken after the first), the first counts
     with pytest.raises(DeviceFault, match="3100 after the reboot, 100 before"):
+        _reboot_motors(ctx, bus, faulted, held, anchors)
+    with pytest.raises(DeviceFault, match="3100 after the reboot, 100 before"):   # and a third time
         _reboot_motors(ctx, bus, faulted, held, anchors)
     assert bus.torque_on == [] and faulted == {3: 0x20} and anchors == {3: 100}

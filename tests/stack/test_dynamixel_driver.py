@@ -204,10 +204,11 @@ def test_a_port_error_is_a_bus_error_and_leaves_the_port_usable(bus, fresh, monk
     fails = {"left": 1}
 
     def flaky(length):
+        got = real(length)              # what arrived is lost with the failed read (no reply left pending)
         if fails["left"]:
             fails["left"] -= 1
             raise serial.SerialException("read failed: [Errno 5] Input/output error")
-        return real(length)
+        return got
 
     monkeypatch.setattr(port, "readPort", flaky)
     bus.retries = 2
