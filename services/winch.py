@@ -105,10 +105,11 @@ STATS_EVERY = 200
 
 def max_goal_step_m(v_max_mps: float, period_s: float, dt_s: float | None = None,
                     timeout_s: float | None = None, factor: float = STEP_SAFETY_FACTOR) -> float:
-    """Largest accepted change of any cable length between two applied goals, m.
+    """Largest accepted change of any cable length from the goal last sent to the motors, m.
 
-    ``factor * v_max * dt``, with ``dt`` the time between the goals' stamps clamped to
-    ``[period_s, timeout_s]`` (``period_s`` when there is no previous goal, e.g. after a hold).
+    ``factor * v_max * dt``, with ``dt`` the time between the new goal's stamp and the last considered
+    goal's (applied or refused, see `_gate`) clamped to ``[period_s, timeout_s]`` (``period_s`` when
+    there is no previous goal, e.g. after a hold).
     With PiSaRo2's winches (r = 30 mm, 77 rpm: v_max = 0.242 m/s) and the 200 Hz bus this is
     2.4 mm per bus cycle, 4.8 mm between goals of the 100 Hz control loop, 24 mm at most after a
     50 ms pause. A larger step is a wrong goal (bad zero, wrong robot, a bug), not a motion.
@@ -120,7 +121,7 @@ def max_goal_step_m(v_max_mps: float, period_s: float, dt_s: float | None = None
     period_s : float
         Bus cycle period.
     dt_s : float, optional
-        Stamp difference between the new goal and the last applied one.
+        Stamp difference between the new goal and the last one considered.
     timeout_s : float, optional
         Goal timeout (upper clamp of ``dt_s``).
     factor : float
