@@ -79,8 +79,9 @@ def low_latency_services(robot) -> frozenset[str]:
 
     All the listed services that have an endpoint must listen on one host, so that a link between two hosts
     keeps the queued transport: on it a put of a publisher in drop mode (the default) to a peer behind a
-    congested or cut network link is dropped after at most 1 ms, while on the low-latency transport, which has no congestion control, it waits for the
-    socket, on the publishing thread (the camera's frame thread), until the peer's lease expires. A network
+    congested or cut network link is dropped after at most 1 ms, while on the low-latency transport, which
+    has no congestion control, it waits for the socket, on the publishing thread (the camera's frame
+    thread), until the peer's lease expires. A network
     link is where that can happen, and the low-latency transport saves only a thread hand-off per message.
     (That transport was first refused across hosts because control had not noticed a cut veth link between
     two network namespaces five leases later; that run also had zenoh on one worker thread, the cause

@@ -218,7 +218,7 @@ def run(ctx) -> None:
                     or msg.stamp_ns in (g.held_stamp, g.ref_stamp) or abs(now_ns() - msg.stamp_ns) > timeout_ns):
                 wake.set()
                 return
-            sent = list(bus.goal_ticks)          # what the motors were last sent, as the driver keeps it
+            sent = bus.goal_ticks                # what the motors were last sent, as the driver keeps it
             held, held_stamp, g.held_source, cause, g.ref_stamp = _gate(
                 ctx, bus, msg, g.held, g.held_stamp, g.held_source, g.cause, sent, g.ref_stamp, v_max,
                 goal_period, timeout_ns * 1e-9)
@@ -333,7 +333,7 @@ def run(ctx) -> None:
                     want_torque, pending_hold = True, True   # torque back on where the cables are
                     ref_stamp = None
                 elif msg.stamp_ns not in (held_stamp, ref_stamp):
-                    sent = list(bus.goal_ticks)  # what the motors were last sent (a reboot sets it too)
+                    sent = bus.goal_ticks        # what the motors were last sent (a reboot sets it too)
                     held, held_stamp, held_source, cause, ref_stamp = _gate(
                         ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, v_max, goal_period,
                         timeout_ns * 1e-9)
@@ -494,10 +494,13 @@ def _reboot_motors(ctx, bus, faulted: dict, held: list, anchors: dict | None = N
     and watchdog rewritten, Goal Position = Present Position), with the torque left off until this
     service's check passes: a motor whose position after the reboot is more than half a turn from the one
     before (a lost multi-turn count: the cable's zero is no longer known) keeps its torque off (the brake
-    holds) and stays faulted. "Before" is the position before the motor's *first* reboot attempt, kept in
-    ``anchors`` (motor ID -> pulses) until an attempt passes: a second release of the e-stop reboots it
-    again but compares with that first position, not with the readings taken after the failed attempt. ``held`` (the goals written every cycle) and ``faulted`` are updated in
-    place motor by motor, so a failure on one motor loses nothing of the others.
+    holds) and stays faulted. "Before" is the position before the motor's *first* reboot attempt (the
+    last reading, else its goal), kept in ``anchors`` (motor ID -> pulses) from before that attempt
+    starts until an attempt passes: a second release of the e-stop reboots it again but compares with
+    that first position, not with the readings taken after a failed attempt. ``held`` (the goals written
+    every cycle) and ``faulted`` are updated in place motor by motor, so a failure on one motor loses
+    nothing of the others. An e-stop engaged meanwhile ends the reboots, the motors not yet back staying
+    faulted with their torque off.
 
     Raises
     ------
@@ -507,38 +510,38 @@ def _reboot_motors(ctx, bus, faulted: dict, held: list, anchors: dict | None = N
         Its position moved by more than half a turn across the reboot, or a protocol error.
     """
     half_turn = bus.pulses_per_rev // 2
-    for dxl_id in list(faulted):
+    anchors = {} if anchors is None else anchors
+
+    def estop_engaged() -> bool:
         if ctx.estop.is_set():
-            # engaged again while rebooting: the motors left stay faulted (torque off), the next release
-            # goes on with them
             ctx.log.warning("e-stop during the reboot: motor(s) %s left faulted", sorted(faulted))
+        return ctx.estop.is_set()
+
+    for dxl_id in list(faulted):
+        if estop_engaged():
             return
         ctx.watchdog()                   # a reboot takes up to REBOOT_WAIT_S a motor
         k = bus.ids.index(dxl_id)
-        if anchors is not None and dxl_id not in anchors:
-            # where it was before any attempt, kept before this one starts: an attempt that fails half-way
-            # (no answer in time) must not leave the next to compare with readings taken after the reboot
-            last = getattr(bus, "last", None)
-            anchors[dxl_id] = int(last.ticks[k]) if last is not None else int(held[k])
-        before, present = bus.reboot(dxl_id, wait_s=REBOOT_WAIT_S, poll_s=REBOOT_POLL_S, torque=False,
-                                     on_wait=ctx.watchdog)
+        if dxl_id not in anchors:
+            # kept before the attempt starts: one that fails half-way (no answer in time) must not leave the
+            # next to compare with readings taken after the reboot
+            anchors[dxl_id] = int(bus.last.ticks[k]) if bus.last is not None else int(held[k])
+        before = anchors[dxl_id]
+        _, present = bus.reboot(dxl_id, wait_s=REBOOT_WAIT_S, poll_s=REBOOT_POLL_S, torque=False,
+                                on_wait=ctx.watchdog)
         ctx.count("reboots")
         held[k] = present                # the goal it holds now, whatever follows
-        if anchors is not None:
-            before = anchors[dxl_id]
-        if before is not None and abs(present - before) > half_turn:
+        if abs(present - before) > half_turn:
             raise DeviceFault(f"motor {dxl_id}: position {present} after the reboot, {before} before "
                               f"(multi-turn count lost?): torque left off, re-home the winch")
-        if ctx.estop.is_set():           # engaged during this motor's reboot: its torque stays off
-            ctx.log.warning("e-stop during the reboot: motor(s) %s left faulted", sorted(faulted))
+        if estop_engaged():              # engaged during this motor's reboot: its torque stays off
             return
         bus.set_motor_torque(dxl_id, True)
-        if anchors is not None:
-            anchors.pop(dxl_id, None)
+        del anchors[dxl_id]
         bits = faulted.pop(dxl_id)
         ctx.counters.pop(f"fault_id{dxl_id}", None)
         ctx.log.warning("motor %d rebooted (hardware error 0x%02x cleared); holding at %d pulses (%+.1f mm)",
-                        dxl_id, bits, present, 0.0 if before is None else 1e3 * bus.m_per_tick * (present - before))
+                        dxl_id, bits, present, 1e3 * bus.m_per_tick * (present - before))
 
 
 def _read_any(bus):

@@ -13,8 +13,8 @@ wall clock), median and p99, for
 - a 300 KB payload (a 640x480 mono8 Frame), with zenoh's shared-memory transport on and off;
 - with the subscriber's callback on a Python thread of its own (zenoh's default, as
   ``transport.Latest``) and on zenoh's receiving thread (``Latest(direct=True)``);
-- the operating system's floor under all of them: the same small message on a plain TCP loopback socket,
-  no zenoh, received by a thread blocked in ``recv`` (:func:`run_socket`).
+- the floor under all of them: the same small message on a plain TCP loopback socket, no zenoh, received
+  and decoded by a thread waiting on the socket (:func:`run_socket`).
 
 The publisher is a second process (this module run with ``--child``), both peers on tcp/127.0.0.1
 with scouting off. Figures move with the machine's load; compare medians and ratios.

@@ -189,7 +189,8 @@ def print_comparison(res: dict, out=None) -> None:
     for label, keys in (("only in the old run", res["only_old"]), ("only in the new run", res["only_new"])):
         if keys:
             print(f"{label}: {', '.join(keys)}", file=out)
-    print(f"regressed (value and ratio worse by more than the tolerance): {', '.join(res['regressed']) or 'none'}", file=out)
+    print("regressed (value and ratio worse by more than the tolerance): "
+          f"{', '.join(res['regressed']) or 'none'}", file=out)
     print(f"targets met before and missed now: {', '.join(res['lost_targets']) or 'none'}", file=out)
 
 

@@ -8,7 +8,7 @@
   two services of ``[services].low_latency``, express publisher, decoded on zenoh's receiving thread as
   ``transport.Latest(direct=True)`` in the event-driven winch, one zenoh worker thread per process) against
   the same message on zenoh's queued transport; again with the CPU latency request where permitted. The
-  operating system's floor under both: the same message on a plain TCP loopback socket, no zenoh
+  floor under both: the same message on a plain TCP loopback socket, no zenoh
   (:func:`stack.bench_messages.run_socket`).
 - Winch cycle: :class:`stack.devices.dynamixel.WinchBus` ``cycle()`` (GroupSyncWrite of 3 goals +
   GroupSyncRead of current, velocity and position) against :class:`sim.dynamixel.server.BusServerProcess`
@@ -82,29 +82,29 @@ def frames(n: int, rate_hz: float = 500.0) -> list[dict]:
     return figs
 
 
+def _trimmed(lat: list[float]) -> list[float]:
+    return lat[min(10, len(lat) // 10):]          # connection warm-up, as bench_messages._report
+
+
 def _floor(n: int) -> tuple[list[float], str]:
     """:func:`stack.bench_messages.run_socket`, trimmed; a failure gives no samples (a NaN figure) and its
     reason for the note, so that the control messages' own figures are kept."""
     from stack import bench_messages as bm
 
     try:
-        lat = bm.run_socket(n, 1e-3)
+        return _trimmed(bm.run_socket(n, 1e-3)), ""
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
         return [], f"; FAILED: {type(exc).__name__}: {exc}"
-    return lat[min(10, len(lat) // 10):], ""
 
 
 def messages(n: int) -> list[dict]:
     """One-way latency of a small control message between two processes."""
     from stack import bench_messages as bm
 
-    def trimmed(lat):
-        return lat[min(10, len(lat) // 10):]          # connection warm-up, as bench_messages._report
-
     # the stack's path for a goal: low-latency transport, express publisher (control), decoded on zenoh's
     # receiving thread (the event-driven winch's Latest(direct=True)); baseline: the queued transport
-    stack_path = trimmed(bm._run("small", n, 1e-3, True, True, True, low_latency=True))
-    queued = trimmed(bm._run("small", n, 1e-3, True, True, True, low_latency=False))
+    stack_path = _trimmed(bm._run("small", n, 1e-3, True, True, True, low_latency=True))
+    queued = _trimmed(bm._run("small", n, 1e-3, True, True, True, low_latency=False))
     m, p = stats_us(stack_path)
     bm_, bp = stats_us(queued)
     base = "same message and callback on zenoh's queued transport (tx queue + tx task, QoS on)"
@@ -129,7 +129,7 @@ def messages(n: int) -> list[dict]:
     req = latency_request()
     if req is not None:
         with req:
-            rt = trimmed(bm._run("small", n, 1e-3, True, True, True, low_latency=True))
+            rt = _trimmed(bm._run("small", n, 1e-3, True, True, True, low_latency=True))
             rfloor, rfloor_err = _floor(n)
         rm, rp = stats_us(rt)
         rfm, rfp = stats_us(rfloor)

@@ -34,7 +34,8 @@ QUICK_KEYS = (
     "vision.apriltag_corner_error",
     "control.dvs_median", "control.vs25d_median", "physics.pisaro2_rtf", "physics.acrobot_rtf",
     "frames.ring_median", "frames.ring_p99", "frames.notify_median", "frames.copies", "messages.control_median",
-    "messages.control_p99", "messages.socket_floor_median", "winch.cycle_median_wire_off", "winch.cycle_median_wire_on",
+    "messages.control_p99", "messages.socket_floor_median", "winch.cycle_median_wire_off",
+    "winch.cycle_median_wire_on",
     "loop.lateness_p99_100hz", "loop.lateness_p99_500hz", "loop.lateness_p99_100hz_plain",
     "loop.lateness_p99_500hz_plain", "loop.drift_100hz", "loop.drift_500hz",
 )

@@ -368,6 +368,7 @@ def test_reboot_policy_keeps_torque_off_after_a_lost_turn_count_and_loses_no_goa
 
     class Bus:
         ids, pulses_per_rev, m_per_tick = (1, 2, 3), 4096, M_PER_TICK
+        last = None                                 # no reading yet: the goals are the anchors
 
         def __init__(self, after):
             self.after, self.torque_on = after, []
@@ -402,7 +403,7 @@ def test_an_estop_during_the_reboot_leaves_the_other_motors_faulted():
     estop = threading.Event()
 
     class Bus:
-        ids, pulses_per_rev = (1, 2, 3), 4096
+        ids, pulses_per_rev, m_per_tick, last = (1, 2, 3), 4096, M_PER_TICK, None
 
         def __init__(self):
             self.rebooted, self.torque_on = [], []
@@ -519,7 +520,7 @@ def test_a_second_release_compares_with_the_position_before_the_first_reboot():
     from stack.errors import BusError, DeviceFault
 
     class Bus:
-        ids, pulses_per_rev = (1, 2, 3), 4096
+        ids, pulses_per_rev, m_per_tick, last = (1, 2, 3), 4096, M_PER_TICK, None
 
         def __init__(self):
             self.torque_on, self.pos, self.attempts = [], {3: 100}, 0
