@@ -7,7 +7,8 @@ Each cycle, on absolute deadlines at ``[services.winch].rate_hz`` (`stack.clock.
    last sent to the motors, over the time since the last goal considered (applied or refused, none
    after a hold: a refused goal never widens the next one's allowance, and goals that did not reach the
    bus never add up); otherwise hold the last applied goal (stale, missing, older or repeated goals,
-   ``hold`` mode, refused jumps are counted). While the e-stop is engaged, or a motor reports a hardware
+   ``hold`` mode, refused jumps are counted; jumps refused one after another for `REFUSED_ESTOP_S`
+   raise the e-stop). While the e-stop is engaged, or a motor reports a hardware
    error, the last applied goals are held and goals are refused; an e-stop release (ESTOP with
    ``engaged=False``) lets goals in again, still under the step limit from the held position;
 2. one bus cycle (`stack.devices.dynamixel.WinchBus.cycle_ticks`): GroupSyncWrite of the goal and
@@ -49,7 +50,13 @@ until a Reboot instruction, e-Manual "Shutdown"). The service then
   A motor whose position after the reboot is more than half a turn from the one before (a lost
   multi-turn count) is not trusted: the e-stop is raised again. The control still needs an ``arm``.
 
-On exit the motors hold (torque on) or turn torque off, as ``[services.winch].on_exit`` says. With
+Goal modes: ``position`` (followed under the step limit), ``hold`` (keep the last applied goal) and
+``torque_off``; a ``position`` goal while the torque is off turns it back on where the cables are. The
+modes share one latest-value stream: a ``torque_off`` followed within one cycle by a ``position`` goal
+is superseded by it. Stopping the robot is the e-stop's job (`messages.ESTOP`, never superseded).
+
+On exit the motors hold (torque on, at the goals last sent) or turn torque off, as
+``[services.winch].on_exit`` says. With
 ``--sim`` the bus is the simulator's pty ``run_dir/dynamixel``.
 
     python -m services.winch --config configs/pisaro2.toml [--sim]
@@ -70,7 +77,8 @@ from stack import messages
 from stack.clock import Rate, now_ns
 from stack.errors import BusError, ConfigError, DeviceFault
 
-__all__ = ["run", "main", "max_goal_step_m", "PORT_WAIT_S", "MAX_BUS_FAILURES", "STEP_SAFETY_FACTOR"]
+__all__ = ["run", "main", "max_goal_step_m", "PORT_WAIT_S", "MAX_BUS_FAILURES", "STEP_SAFETY_FACTOR",
+           "REFUSED_ESTOP_S"]
 
 PORT_WAIT_S = 30.0
 """How long the service waits for the serial port (or the simulator's pty) to appear and open, s."""
@@ -85,9 +93,15 @@ MAX_BUS_FAILURES = 5
 """Consecutive failed bus cycles (each after its retries) that raise the e-stop."""
 
 STEP_SAFETY_FACTOR = 2.0
+"""A goal may move a cable at most this many times the winch's no-load speed (see `max_goal_step_m`)."""
+
 JUMP_FACTOR = 5.0
 """A goal step beyond ``JUMP_FACTOR`` times the step limit is refused; between 1 and this it is clamped."""
-"""A goal may move a cable at most this many times the winch's no-load speed (see `max_goal_step_m`)."""
+
+REFUSED_ESTOP_S = 0.25
+"""Goals refused as jumps, one after another, for this long (their stamps' span, s) raise the e-stop:
+the robot is held while its controller believes it moves (a bad zero, the wrong robot's goals, a lag
+the winches cannot make up), and the operator must know."""
 
 BUS_WATCHDOG_S = None
 """Bus Watchdog period written to the motors (None: off). Candidate config key."""
@@ -203,6 +217,7 @@ def run(ctx) -> None:
     bus_lock = threading.Lock()         # the loop's cycle, or a goal written on its receiving thread
     wake = threading.Event()            # event-driven: a goal (or a read) for the loop
     g = _Shared()
+    refusals = _Refusals()              # jumps refused one after another (under the bus lock)
     bus = None
 
     def on_goal(rec) -> None:
@@ -221,7 +236,7 @@ def run(ctx) -> None:
             sent = bus.goal_ticks                # what the motors were last sent, as the driver keeps it
             held, held_stamp, g.held_source, cause, g.ref_stamp = _gate(
                 ctx, bus, msg, g.held, g.held_stamp, g.held_source, g.cause, sent, g.ref_stamp, v_max,
-                goal_period, timeout_ns * 1e-9)
+                goal_period, timeout_ns * 1e-9, refusals)
             g.held, g.held_stamp, g.cause = held, held_stamp, cause
             if held != g.last_written:
                 try:
@@ -336,7 +351,7 @@ def run(ctx) -> None:
                     sent = bus.goal_ticks        # what the motors were last sent (a reboot sets it too)
                     held, held_stamp, held_source, cause, ref_stamp = _gate(
                         ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, v_max, goal_period,
-                        timeout_ns * 1e-9)
+                        timeout_ns * 1e-9, refusals)
                 # ---- one bus cycle ---------------------------------------------------------------------
                 t0 = time.perf_counter()
                 fault = reading = None
@@ -358,13 +373,15 @@ def run(ctx) -> None:
                     if pending_hold:
                         held, held_stamp, held_source = list(_read_any(bus).ticks), None, None
                         ref_stamp = None
-                        pending_hold = False
                     if want_torque != torque:
                         bus.write_ticks(held)
                         bus.set_torque(want_torque)
                         torque = want_torque
                         ctx.count("torque_on" if torque else "torque_off")
                         log.warning("torque %s on request", "on" if torque else "off")
+                    # only once the torque is on: after a failed (perhaps partial) change the next attempt
+                    # reads again where the cables are, not where they were a cycle ago
+                    pending_hold = False
                     # event-driven: a read that fell due leaves with the next goal (one write), or alone once
                     # read_grace has passed without one: a goal never waits behind a read sent without it
                     read_due = not event_driven or (t_cycle >= read_at and (
@@ -554,7 +571,22 @@ def _read_any(bus):
         return exc.reading
 
 
-def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, v_max, period, timeout_s):
+class _Refusals:
+    """The goals refused as jumps one after another (see `_gate` and `REFUSED_ESTOP_S`)."""
+
+    __slots__ = ("first_ns", "n", "raised")
+
+    def __init__(self):
+        self.clear()
+
+    def clear(self) -> None:
+        self.first_ns: int | None = None     # stamp of the first refused goal of the run
+        self.n = 0
+        self.raised = False                  # the e-stop was raised for this run
+
+
+def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, v_max, period, timeout_s,
+          refusals: _Refusals | None = None):
     """Apply a fresh position goal if it is valid and within the step limit (clamped to it when a little
     beyond): ``(ticks, stamp, source, cause, ref_stamp)`` of the goal now held, its provenance going with
     it; else those of ``held`` unchanged.
@@ -564,7 +596,15 @@ def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, 
     considered (None after a hold: one period). The returned ``ref_stamp`` is this goal's, refused or not,
     so a stream of wrong goals stays refused instead of earning a larger step with each refusal. A goal
     not newer than ``ref_stamp`` is dropped (``goal_out_of_order``), unless it is older by more than the
-    timeout (a clock stepped back, a restarted publisher): it is then taken as the first after a hold."""
+    timeout (a clock stepped back, a restarted publisher): it is then taken as the first after a hold.
+
+    Whether a step is a jump (refused) is judged on at least one period's limit, so jitter in the goals'
+    stamps does not refuse a good goal; a goal is then applied (or clamped) within the time its stamp
+    actually gives, so a publisher faster than one goal a period moves the winches no faster than
+    ``v_max * STEP_SAFETY_FACTOR``. With ``refusals`` (the service's), jumps refused one after another for
+    `REFUSED_ESTOP_S` raise the e-stop once; an applied goal or a hold (no ``ref_stamp``) ends the run."""
+    if refusals is not None and ref_stamp is None:
+        refusals.clear()
     if ref_stamp is not None and msg.stamp_ns <= ref_stamp:
         if ref_stamp - msg.stamp_ns <= timeout_s * 1e9:
             ctx.count("goal_out_of_order")
@@ -589,16 +629,29 @@ def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, 
         if n & (n - 1) == 0:
             ctx.log.warning("goal refused (#%d): step %.1f mm > %.1f mm", n, 1e3 * step,
                             1e3 * JUMP_FACTOR * limit)
+        if refusals is not None:
+            if refusals.first_ns is None:
+                refusals.first_ns = msg.stamp_ns
+            refusals.n += 1
+            span_s = (msg.stamp_ns - refusals.first_ns) * 1e-9
+            if span_s >= REFUSED_ESTOP_S and not refusals.raised:
+                refusals.raised = True
+                ctx.raise_estop(f"winch: {refusals.n} goals refused in {span_s:.2f} s, step {1e3 * step:.1f} mm "
+                                f"> {1e3 * JUMP_FACTOR * limit:.1f} mm (zero, robot or control wrong?)")
         return held, held_stamp, held_source, cause, ref
+    if refusals is not None:
+        refusals.clear()
+    if dt is not None and dt < period:
+        # goals closer than one period (a faster publisher): only the motion their stamps allow
+        limit = max_goal_step_m(v_max, dt, dt, timeout_s)
+    ctx.count("goals_applied")
     if step > limit:
         # a little faster than the winches: move towards it at the limit (refusing it would leave
         # every later goal of a ramp further away, and the robot stuck)
         ctx.count("goal_clamped")
         sent_l2 = bus.ticks_to_l2(sent)
         l2 = sent_l2 + (bus.ticks_to_l2(target) - sent_l2) * (limit / step)
-        ctx.count("goals_applied")
         return bus.l2_to_ticks(l2), msg.stamp_ns, msg.source_ns, "", ref
-    ctx.count("goals_applied")
     return target, msg.stamp_ns, msg.source_ns, "", ref
 
 

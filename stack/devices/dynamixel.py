@@ -780,6 +780,8 @@ class WinchBus:
         """
         port = self._port
         previous = dict(self._goal_ticks)
+        flushed_before = port.flushed_ns
+        port.tx_failed = False
         port.hold_writes()
         error: BusError | MotorFault | None = None
         try:
@@ -789,13 +791,15 @@ class WinchBus:
             error = exc
         finally:
             unsent = port.discard_held()    # nothing left the buffer (write_ticks refused the goal)
-            if unsent or port.tx_failed:
+            left = not unsent and not port.tx_failed and port.flushed_ns != flushed_before
+            if not left:
                 self._goal_ticks.clear()
                 self._goal_ticks.update(previous)
-        if port.tx_failed:                  # nothing was sent: say so, not only that no reply came
+        if not left:                        # nothing was sent: say so, not only that no reply came
             if not isinstance(error, BusError):     # a BusError of the read counted itself
                 self.counters.bus_errors += 1
-            raise BusError(f"{self.port_name}: bus: sync write Goal_Position + sync read: write failed"
+            raise BusError(f"{self.port_name}: bus: sync write Goal_Position + sync read: "
+                           + ("write failed" if port.tx_failed else "nothing sent")
                            + (f" ({error})" if error is not None else "")) from error
         self.last_write_ns = port.flushed_ns
         if error is not None:
@@ -812,7 +816,8 @@ class WinchBus:
         return reading
 
     def close(self, on_exit: str = "hold") -> None:
-        """Leave the motors holding (torque on) or with torque off, then close the port.
+        """Leave the motors holding (the goals last sent written again, torque as it is) or with torque
+        off, then close the port.
 
         Best effort: bus errors during the exit action are swallowed, the port is always closed.
         """
@@ -820,7 +825,12 @@ class WinchBus:
             raise ValueError(f"on_exit: 'hold' or 'torque_off', got {on_exit!r}")
         try:
             if on_exit == "hold":
-                self.hold()
+                # the goals last sent, not the present positions: under load those differ from the goals
+                # by the servo error, and writing them would let the cables give way by as much
+                if len(self._goal_ticks) == len(self.ids):
+                    self.write_ticks(self.goal_ticks)
+                else:
+                    self.hold()
             else:
                 self.set_torque(False)
         except (BusError, DeviceFault):

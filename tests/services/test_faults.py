@@ -434,9 +434,12 @@ def test_event_mode_ticks_on_each_pose_and_holds_when_the_frames_stop(tmp_path):
         goals = [g for g in r.goals.snapshot() if t0 <= g[0] <= t1]     # running or holding: a tick each
         ratio = len(goals) / max(1, len(poses))
         exposures = sorted(p[1] for p in poses)
-        # a goal's tick starts after the exposure of the pose it was computed from
+        # a goal's tick starts after the exposure of the pose it was computed from: of the goals received
+        # 50 ms into the window (those received sooner may come from poses received before it, this
+        # test's subscriptions lagging by a few ms on a loaded machine), none is stamped before the first
+        # exposure received in it
         first = exposures[0] if exposures else t1
-        late = [g for g in goals if g[1] < first]
+        late = [g for g in goals if g[0] >= t0 + 50_000_000 and g[1] < first]
         print(f"event mode: {len(goals)} goals for {len(poses)} poses in 1 s (ratio {ratio:.2f})")
         # a tick per pose, less the poses that waited behind a tick running late (newest wins) and
         # the goals this test's own subscription misses on a loaded machine (0.53 was seen under load);

@@ -198,9 +198,36 @@ def test_holds_when_goals_stop(stack):
 def test_jump_is_refused_and_held(stack):
     here = stack.follow(stack.position())
     jumps0 = stack.counter("goal_jump")
-    stack.wait_counter("goal_jump", jumps0, publish=here + np.array([0.5, 0.0, 0.0]))
+    stack.send(here + np.array([0.5, 0.0, 0.0]))      # one wrong goal (a stream of them raises the e-stop)
+    stack.wait_counter("goal_jump", jumps0)
     msg = stack.states_after(10)
     np.testing.assert_allclose(msg.position_m, here, atol=M_PER_TICK)
+
+
+def test_a_stream_of_refused_goals_raises_the_estop(stack):
+    """Wrong goals refused one after another for REFUSED_ESTOP_S: the robot holds while its controller
+    believes it moves, so the service says so with the e-stop; released, good goals are followed again."""
+    from services.winch import REFUSED_ESTOP_S
+
+    here = stack.follow(stack.position())
+    estops = transport.Latest(stack.session, messages.estop(stack.robot.name), messages.ESTOP)
+    try:
+        wrong = here + np.array([0.05, 0.0, 0.0])         # 50 mm off: a bad zero
+        t0 = time.monotonic()
+        deadline = t0 + WAIT_S
+        while time.monotonic() < deadline and not (estops.get() is not None and estops.get().source == "winch"):
+            stack.send(wrong)
+            time.sleep(0.002)
+        msg = estops.get()
+        assert msg is not None and msg.source == "winch" and msg.engaged, stack.log()
+        assert "goals refused" in msg.reason, msg.reason
+        assert time.monotonic() - t0 >= REFUSED_ESTOP_S              # not before the refusals lasted
+        np.testing.assert_allclose(stack.states_after(5).position_m, here, atol=M_PER_TICK)
+        stack.estop.put(source="test", reason="release", engaged=False)
+        target = here + np.array([0.001, 0.0, 0.0])
+        np.testing.assert_allclose(stack.follow(target), target, atol=M_PER_TICK)
+    finally:
+        estops.close()
 
 
 def test_after_a_pause_the_first_goal_gets_one_period_of_step(stack):
@@ -497,6 +524,84 @@ def test_the_step_is_measured_from_the_goal_the_motors_were_sent():
     step = M_PER_TICK * max(abs(a - b) for a, b in zip(out, sent))
     assert ctx.counters["goal_clamped"] == 1
     assert step <= max_goal_step_m(V_MAX, GOAL_PERIOD) + M_PER_TICK      # one goal period's step from the bus
+
+
+def test_a_publisher_faster_than_one_goal_a_period_moves_the_winch_no_faster():
+    """Goals 0.1 ms apart (20 a goal period), each a little ahead of the last sent: the step allowed is
+    the time their stamps span, not a period per goal."""
+    from services.winch import STEP_SAFETY_FACTOR, _gate
+
+    ctx, bus = _gate_ctx(), _GateBus()
+    t0 = 1_000_000_000
+    sent, stamp, ref = [0, 0, 0], t0, t0
+    for k in range(1, 21):
+        goal = [1.0 + 0.0001 * k, 1.0, 1.0]            # 0.1 mm a goal: 1 m/s, twice the limit's 0.48 m/s
+        sent, stamp, _src, cause, ref = _gate(ctx, bus, _goal(t0 + k * 100_000, goal), sent, stamp, None, "",
+                                              sent, ref, V_MAX, GOAL_PERIOD, TIMEOUT)
+    moved = M_PER_TICK * sent[0]
+    allowed = STEP_SAFETY_FACTOR * V_MAX * 20 * 100e-6                # 2 v_max over the 2 ms spanned
+    assert moved <= allowed + M_PER_TICK, (moved, allowed)
+    assert moved >= allowed - 20 * M_PER_TICK                         # it did follow, at the limit
+    assert "goal_jump" not in ctx.counters and ctx.counters["goal_clamped"] >= 10
+
+
+def test_jitter_in_the_stamps_does_not_refuse_a_good_goal():
+    """A goal stamped 0.4 ms after the last (a late and an early stamp) with a step that fits one period
+    is not a jump: it is clamped to what 0.4 ms allows, and the next goal catches up."""
+    from services.winch import _gate, max_goal_step_m
+
+    ctx, bus = _gate_ctx(), _GateBus()
+    t0 = 1_000_000_000
+    step = 0.8 * max_goal_step_m(V_MAX, GOAL_PERIOD)        # fits a period, 4 times what 0.4 ms allows
+    first = [1.0 + step, 1.0, 1.0]
+    held, stamp, _src, cause, ref = _gate(ctx, bus, _goal(t0 + 400_000, first), [0, 0, 0], t0, None, "",
+                                          [0, 0, 0], t0, V_MAX, GOAL_PERIOD, TIMEOUT)
+    assert "goal_jump" not in ctx.counters and ctx.counters["goal_clamped"] == 1
+    assert 0 < M_PER_TICK * held[0] <= max_goal_step_m(V_MAX, 400e-6, 400e-6) + M_PER_TICK
+    held, *_ = _gate(ctx, bus, _goal(t0 + 4_000_000, first), held, stamp, None, "", held, ref, V_MAX,
+                     GOAL_PERIOD, TIMEOUT)
+    assert held == bus.l2_to_ticks(first)
+
+
+def _estop_ctx():
+    ctx = _gate_ctx()
+    ctx.estops = []
+    ctx.raise_estop = ctx.estops.append
+    return ctx
+
+
+def test_refusals_for_a_quarter_second_raise_the_estop_once():
+    from services.winch import REFUSED_ESTOP_S, _gate, _Refusals
+
+    ctx, bus, refusals = _estop_ctx(), _GateBus(), _Refusals()
+    t0 = 1_000_000_000
+    wrong = [1.05, 1.0, 1.0]
+    held, stamp, ref = [0, 0, 0], None, None
+    n_before = int(REFUSED_ESTOP_S / GOAL_PERIOD)       # the goals whose stamps span less than the time
+    for k in range(2 * n_before):
+        held, stamp, _src, cause, ref = _gate(ctx, bus, _goal(t0 + k * 2_000_000, wrong), held, stamp, None, "",
+                                              held, ref, V_MAX, GOAL_PERIOD, TIMEOUT, refusals)
+        assert len(ctx.estops) == (0 if k < n_before else 1), k
+    assert held == [0, 0, 0] and "goals refused" in ctx.estops[0] and "50.0 mm" in ctx.estops[0]
+
+
+def test_a_goal_applied_or_a_hold_starts_the_refusals_again():
+    from services.winch import REFUSED_ESTOP_S, _gate, _Refusals
+
+    ctx, bus, refusals = _estop_ctx(), _GateBus(), _Refusals()
+    t0 = 1_000_000_000
+    wrong, good = [1.05, 1.0, 1.0], [1.0, 1.0, 1.0]
+    held, stamp, ref = [0, 0, 0], None, None
+    n = int(REFUSED_ESTOP_S / GOAL_PERIOD)
+    t = t0
+    for k in range(3 * n):
+        # a good goal every 0.8 REFUSED_ESTOP_S of wrong ones, and a hold in the middle: never 0.25 s in a row
+        after_hold = k == 3 * n // 2
+        goal = good if k % int(0.8 * n) == 0 else wrong
+        t += 2_000_000
+        held, stamp, _src, cause, ref = _gate(ctx, bus, _goal(t, goal), held, stamp, None, "", held,
+                                              None if after_hold else ref, V_MAX, GOAL_PERIOD, TIMEOUT, refusals)
+    assert ctx.estops == [] and ctx.counters["goal_jump"] > 2 * n
 
 
 def test_older_goals_are_dropped_unless_the_clock_stepped_back():

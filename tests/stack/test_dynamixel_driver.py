@@ -298,3 +298,33 @@ def test_fast_sync_read_reply_parsing_unstuffs_and_skips_a_late_status_packet():
     # an error number in one block names that motor
     with pytest.raises(DeviceFault, match="motor 3"):
         _parser([p.build_fast_status([(0, 1, data[1]), (0, 2, data[2]), (4, 3, data[3])])])._fast_blocks()
+
+
+def test_hold_on_close_keeps_the_goals_not_the_present_positions(fresh):
+    """The motors are on their way to the last goals (under load they would sit a servo error short of
+    them): closing with "hold" leaves those goals, so nothing gives way when the service stops."""
+    b = open_bus(fresh)
+    start = b.read().ticks
+    goal = [t + 2000 for t in start]                  # half a turn: the motors take a while to get there
+    b.write_ticks(goal)
+    b.close("hold")
+    assert [reg(fresh, i, "Goal_Position") for i in IDS] == goal
+    assert [reg(fresh, i, "Torque_Enable") for i in IDS] == [1, 1, 1]
+    assert any(abs(reg(fresh, i, "Present_Position") - g) > 100 for i, g in zip(IDS, goal))   # still moving
+
+
+def test_a_cycle_that_sent_nothing_is_a_bus_error_and_counts_no_goal(bus, fresh, monkeypatch):
+    """The read failing before its packets leave (the port refusing the transaction): the goal did not
+    reach the motors, so neither `goal_ticks` nor `last_write_ns` say it did."""
+    bus.cycle_ticks(bus.goal_ticks)                   # a first held-back write: flushed_ns is set
+    before = bus.goal_ticks
+    bus.write_ticks(before)                           # a plain write after it: last_write_ns is later
+    written = bus.last_write_ns
+
+    def refused():
+        raise BusError("port busy")
+    monkeypatch.setattr(bus, "read", refused)
+    with pytest.raises(BusError, match="nothing sent"):
+        bus.cycle_ticks([t + 5 for t in before])
+    assert bus.goal_ticks == before and bus.last_write_ns == written
+    assert [reg(fresh, i, "Goal_Position") for i in IDS] == list(before)
