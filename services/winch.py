@@ -6,7 +6,8 @@ Each cycle, on absolute deadlines at ``[services.winch].rate_hz`` (`stack.clock.
    goal_timeout_ms``), in ``position`` mode and within the step limit (`max_goal_step_m`) of the goal
    last sent to the motors, over the time since the last goal considered (applied or refused, none
    after a hold: a refused goal never widens the next one's allowance, and goals that did not reach the
-   bus never add up); otherwise hold the last applied goal (stale, missing, older or repeated goals,
+   bus never add up; a goal moves the winches no further than the time that has really passed since
+   the last goal arrived allows); otherwise hold the last applied goal (stale, missing, older or repeated goals,
    ``hold`` mode, refused jumps are counted; jumps refused one after another for `REFUSED_ESTOP_S`
    raise the e-stop). While the e-stop is engaged, or a motor reports a hardware
    error, the last applied goals are held and goals are refused; an e-stop release (ESTOP with
@@ -55,7 +56,7 @@ Goal modes: ``position`` (followed under the step limit), ``hold`` (keep the las
 modes share one latest-value stream: a ``torque_off`` followed within one cycle by a ``position`` goal
 is superseded by it. Stopping the robot is the e-stop's job (`messages.ESTOP`, never superseded).
 
-On exit the motors hold (torque on, at the goals last sent) or turn torque off, as
+On exit the motors hold (at the goals last sent; the torque stays as it is) or turn torque off, as
 ``[services.winch].on_exit`` says. With
 ``--sim`` the bus is the simulator's pty ``run_dir/dynamixel``.
 
@@ -123,7 +124,9 @@ def max_goal_step_m(v_max_mps: float, period_s: float, dt_s: float | None = None
 
     ``factor * v_max * dt``, with ``dt`` the time between the new goal's stamp and the last considered
     goal's (applied or refused, see `_gate`) clamped to ``[period_s, timeout_s]`` (``period_s`` when
-    there is no previous goal, e.g. after a hold).
+    there is no previous goal, e.g. after a hold). `_gate` refuses a step beyond `JUMP_FACTOR` times
+    this; a goal closer than one period to the last (by its stamp or by its arrival) is applied within
+    this limit computed with ``period_s = dt_s`` = that time.
     With PiSaRo2's winches (r = 30 mm, 77 rpm: v_max = 0.242 m/s) and the 200 Hz bus this is
     2.4 mm per bus cycle, 4.8 mm between goals of the 100 Hz control loop, 24 mm at most after a
     50 ms pause. A larger step is a wrong goal (bad zero, wrong robot, a bug), not a motion.
@@ -217,7 +220,7 @@ def run(ctx) -> None:
     bus_lock = threading.Lock()         # the loop's cycle, or a goal written on its receiving thread
     wake = threading.Event()            # event-driven: a goal (or a read) for the loop
     g = _Shared()
-    refusals = _Refusals()              # jumps refused one after another (under the bus lock)
+    gate_state = _GateState()           # receipt times and refused runs of the step gate (under the bus lock)
     bus = None
 
     def on_goal(rec) -> None:
@@ -236,7 +239,7 @@ def run(ctx) -> None:
             sent = bus.goal_ticks                # what the motors were last sent, as the driver keeps it
             held, held_stamp, g.held_source, cause, g.ref_stamp = _gate(
                 ctx, bus, msg, g.held, g.held_stamp, g.held_source, g.cause, sent, g.ref_stamp, v_max,
-                goal_period, timeout_ns * 1e-9, refusals)
+                goal_period, timeout_ns * 1e-9, gate_state)
             g.held, g.held_stamp, g.cause = held, held_stamp, cause
             if held != g.last_written:
                 try:
@@ -351,7 +354,7 @@ def run(ctx) -> None:
                     sent = bus.goal_ticks        # what the motors were last sent (a reboot sets it too)
                     held, held_stamp, held_source, cause, ref_stamp = _gate(
                         ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, v_max, goal_period,
-                        timeout_ns * 1e-9, refusals)
+                        timeout_ns * 1e-9, gate_state)
                 # ---- one bus cycle ---------------------------------------------------------------------
                 t0 = time.perf_counter()
                 fault = reading = None
@@ -571,22 +574,29 @@ def _read_any(bus):
         return exc.reading
 
 
-class _Refusals:
-    """The goals refused as jumps one after another (see `_gate` and `REFUSED_ESTOP_S`)."""
+class _GateState:
+    """What `_gate` keeps between goals, besides the reference stamp: when the last goal considered was
+    received, and the run of goals refused as jumps one after another (see `REFUSED_ESTOP_S`). Times
+    are the receiver's monotonic clock (``clock``, ns), never the publisher's stamps: a publisher's
+    clock that steps, or two publishers whose clocks disagree, can neither widen a step nor hide a run
+    of refusals."""
 
-    __slots__ = ("first_ns", "n", "raised")
+    __slots__ = ("clock", "rx_ns", "first_ns", "n", "raised")
 
-    def __init__(self):
+    def __init__(self, clock=time.monotonic_ns):
+        self.clock = clock
+        self.rx_ns: int | None = None        # when the last goal considered was received
         self.clear()
 
     def clear(self) -> None:
-        self.first_ns: int | None = None     # stamp of the first refused goal of the run
+        """End the run of refusals."""
+        self.first_ns: int | None = None     # when the run's first refused goal was received
         self.n = 0
         self.raised = False                  # the e-stop was raised for this run
 
 
 def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, v_max, period, timeout_s,
-          refusals: _Refusals | None = None):
+          state: _GateState | None = None):
     """Apply a fresh position goal if it is valid and within the step limit (clamped to it when a little
     beyond): ``(ticks, stamp, source, cause, ref_stamp)`` of the goal now held, its provenance going with
     it; else those of ``held`` unchanged.
@@ -598,19 +608,27 @@ def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, 
     not newer than ``ref_stamp`` is dropped (``goal_out_of_order``), unless it is older by more than the
     timeout (a clock stepped back, a restarted publisher): it is then taken as the first after a hold.
 
-    Whether a step is a jump (refused) is judged on at least one period's limit, so jitter in the goals'
-    stamps does not refuse a good goal; a goal is then applied (or clamped) within the time its stamp
-    actually gives, so a publisher faster than one goal a period moves the winches no faster than
-    ``v_max * STEP_SAFETY_FACTOR``. With ``refusals`` (the service's), jumps refused one after another for
-    `REFUSED_ESTOP_S` raise the e-stop once; an applied goal or a hold (no ``ref_stamp``) ends the run."""
-    if refusals is not None and ref_stamp is None:
-        refusals.clear()
+    A step beyond ``JUMP_FACTOR`` times the limit over that time (at least one period, so jitter in the
+    stamps refuses no good goal) is a jump, refused. Otherwise the goal is applied, or clamped, within
+    the limit over the time its stamp actually gives and, with ``state`` (the service's), over the time
+    since the last goal considered was received: a publisher faster than one goal a period, or stamps
+    from clocks that disagree, move the winches no faster than ``STEP_SAFETY_FACTOR * v_max``. With
+    ``state``, jumps refused one after another for `REFUSED_ESTOP_S` (receiver time) raise the e-stop
+    once; an applied goal or a hold (no ``ref_stamp``) ends the run."""
+    now = None if state is None else state.clock()
+    if state is not None and ref_stamp is None:
+        state.clear()
     if ref_stamp is not None and msg.stamp_ns <= ref_stamp:
         if ref_stamp - msg.stamp_ns <= timeout_s * 1e9:
             ctx.count("goal_out_of_order")
             return held, held_stamp, held_source, cause, ref_stamp
         ref_stamp = None     # far older: the publisher's clock stepped back, or a new publisher; one period
     ref = msg.stamp_ns
+    rx_dt = None
+    if state is not None:
+        if state.rx_ns is not None:
+            rx_dt = max(0.0, (now - state.rx_ns) * 1e-9)
+        state.rx_ns = now
     try:
         target = bus.l2_to_ticks(msg.l2)
     except ValueError as exc:
@@ -629,21 +647,25 @@ def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, 
         if n & (n - 1) == 0:
             ctx.log.warning("goal refused (#%d): step %.1f mm > %.1f mm", n, 1e3 * step,
                             1e3 * JUMP_FACTOR * limit)
-        if refusals is not None:
-            if refusals.first_ns is None:
-                refusals.first_ns = msg.stamp_ns
-            refusals.n += 1
-            span_s = (msg.stamp_ns - refusals.first_ns) * 1e-9
-            if span_s >= REFUSED_ESTOP_S and not refusals.raised:
-                refusals.raised = True
-                ctx.raise_estop(f"winch: {refusals.n} goals refused in {span_s:.2f} s, step {1e3 * step:.1f} mm "
+        if state is not None:
+            if state.first_ns is None:
+                state.first_ns = now
+            state.n += 1
+            span_s = (now - state.first_ns) * 1e-9
+            if span_s >= REFUSED_ESTOP_S and not state.raised:
+                state.raised = True
+                ctx.raise_estop(f"winch: {state.n} goals refused in {span_s:.2f} s, step {1e3 * step:.1f} mm "
                                 f"> {1e3 * JUMP_FACTOR * limit:.1f} mm (zero, robot or control wrong?)")
         return held, held_stamp, held_source, cause, ref
-    if refusals is not None:
-        refusals.clear()
-    if dt is not None and dt < period:
-        # goals closer than one period (a faster publisher): only the motion their stamps allow
-        limit = max_goal_step_m(v_max, dt, dt, timeout_s)
+    if state is not None:
+        state.clear()
+    # the time this goal may move the winches over: its stamp's, and no more than has really passed
+    # since the last goal considered arrived (a hold: one period, as above)
+    move_dt = period if dt is None else dt
+    if rx_dt is not None:
+        move_dt = min(move_dt, rx_dt)
+    if move_dt < period:
+        limit = max_goal_step_m(v_max, move_dt, move_dt, timeout_s)
     ctx.count("goals_applied")
     if step > limit:
         # a little faster than the winches: move towards it at the limit (refusing it would leave
@@ -651,7 +673,10 @@ def _gate(ctx, bus, msg, held, held_stamp, held_source, cause, sent, ref_stamp, 
         ctx.count("goal_clamped")
         sent_l2 = bus.ticks_to_l2(sent)
         l2 = sent_l2 + (bus.ticks_to_l2(target) - sent_l2) * (limit / step)
-        return bus.l2_to_ticks(l2), msg.stamp_ns, msg.source_ns, "", ref
+        # rounded towards the goal sent: a limit of less than a tick rounds to no step, never to a tick
+        k = int(limit / bus.m_per_tick)
+        ticks = [s_ + max(-k, min(k, t - s_)) for t, s_ in zip(bus.l2_to_ticks(l2), sent)]
+        return ticks, msg.stamp_ns, msg.source_ns, "", ref
     return target, msg.stamp_ns, msg.source_ns, "", ref
 
 

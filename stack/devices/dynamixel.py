@@ -816,8 +816,8 @@ class WinchBus:
         return reading
 
     def close(self, on_exit: str = "hold") -> None:
-        """Leave the motors holding (the goals last sent written again, torque as it is) or with torque
-        off, then close the port.
+        """Leave the motors holding (the goals last sent written again; with the torque off, the present
+        positions; the torque as it is) or with torque off, then close the port.
 
         Best effort: bus errors during the exit action are swallowed, the port is always closed.
         """
@@ -826,8 +826,9 @@ class WinchBus:
         try:
             if on_exit == "hold":
                 # the goals last sent, not the present positions: under load those differ from the goals
-                # by the servo error, and writing them would let the cables give way by as much
-                if len(self._goal_ticks) == len(self.ids):
+                # by the servo error, and writing them would let the cables give way by as much; with the
+                # torque off the cables may have moved since: the present positions, for whoever turns it on
+                if self.torque and len(self._goal_ticks) == len(self.ids):
                     self.write_ticks(self.goal_ticks)
                 else:
                     self.hold()

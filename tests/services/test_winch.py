@@ -570,38 +570,110 @@ def _estop_ctx():
     return ctx
 
 
-def test_refusals_for_a_quarter_second_raise_the_estop_once():
-    from services.winch import REFUSED_ESTOP_S, _gate, _Refusals
+class _Clock:
+    """The receiver's monotonic clock of a `_GateState`, advanced by the test (ns)."""
 
-    ctx, bus, refusals = _estop_ctx(), _GateBus(), _Refusals()
+    def __init__(self, t_ns: int = 5_000_000_000):
+        self.t = t_ns
+
+    def __call__(self) -> int:
+        return self.t
+
+
+def _feed(ctx, bus, state, clock, goals, held=None, stamp=None, ref=None):
+    """Goals ``(receipt dt ns, stamp ns, l2)`` through `_gate` as the service does (the motors sent each
+    applied goal); ``l2`` None is a hold (the service resets the reference). Returns (held, stamp, ref)."""
+    from services.winch import _gate
+
+    held = [0, 0, 0] if held is None else held
+    for rx_dt, t, l2 in goals:
+        clock.t += rx_dt
+        if l2 is None:
+            stamp = ref = None
+            continue
+        held, stamp, _src, _cause, ref = _gate(ctx, bus, _goal(t, l2), held, stamp, None, "", held, ref, V_MAX,
+                                               GOAL_PERIOD, TIMEOUT, state)
+    return held, stamp, ref
+
+
+def test_refusals_for_a_quarter_second_raise_the_estop_once():
+    from services.winch import REFUSED_ESTOP_S, _GateState
+
+    ctx, bus, clock = _estop_ctx(), _GateBus(), _Clock()
+    state = _GateState(clock)
     t0 = 1_000_000_000
     wrong = [1.05, 1.0, 1.0]
+    n_before = int(REFUSED_ESTOP_S / GOAL_PERIOD)       # the goals received within the time after the first
     held, stamp, ref = [0, 0, 0], None, None
-    n_before = int(REFUSED_ESTOP_S / GOAL_PERIOD)       # the goals whose stamps span less than the time
     for k in range(2 * n_before):
-        held, stamp, _src, cause, ref = _gate(ctx, bus, _goal(t0 + k * 2_000_000, wrong), held, stamp, None, "",
-                                              held, ref, V_MAX, GOAL_PERIOD, TIMEOUT, refusals)
+        held, stamp, ref = _feed(ctx, bus, state, clock, [(2_000_000, t0 + k * 2_000_000, wrong)], held, stamp, ref)
         assert len(ctx.estops) == (0 if k < n_before else 1), k
     assert held == [0, 0, 0] and "goals refused" in ctx.estops[0] and "50.0 mm" in ctx.estops[0]
 
 
-def test_a_goal_applied_or_a_hold_starts_the_refusals_again():
-    from services.winch import REFUSED_ESTOP_S, _gate, _Refusals
+def test_a_clock_step_in_the_goals_does_not_hide_a_run_of_refusals():
+    """0.1 s of refused goals, then their stamps 2 s back (a publisher's clock stepped), then more: the run
+    is timed on the receiver's clock, so the e-stop comes 0.25 s after the first refusal all the same."""
+    from services.winch import REFUSED_ESTOP_S, _GateState
 
-    ctx, bus, refusals = _estop_ctx(), _GateBus(), _Refusals()
-    t0 = 1_000_000_000
-    wrong, good = [1.05, 1.0, 1.0], [1.0, 1.0, 1.0]
-    held, stamp, ref = [0, 0, 0], None, None
+    ctx, bus, clock = _estop_ctx(), _GateBus(), _Clock()
+    state = _GateState(clock)
+    wrong, t0, p = [1.05, 1.0, 1.0], 10_000_000_000, 2_000_000
     n = int(REFUSED_ESTOP_S / GOAL_PERIOD)
-    t = t0
-    for k in range(3 * n):
-        # a good goal every 0.8 REFUSED_ESTOP_S of wrong ones, and a hold in the middle: never 0.25 s in a row
-        after_hold = k == 3 * n // 2
-        goal = good if k % int(0.8 * n) == 0 else wrong
-        t += 2_000_000
-        held, stamp, _src, cause, ref = _gate(ctx, bus, _goal(t, goal), held, stamp, None, "", held,
-                                              None if after_hold else ref, V_MAX, GOAL_PERIOD, TIMEOUT, refusals)
-    assert ctx.estops == [] and ctx.counters["goal_jump"] > 2 * n
+    goals = [(p, t0 + k * p, wrong) for k in range(50)] + [(p, t0 - 2_000_000_000 + k * p, wrong) for k in range(n)]
+    _feed(ctx, bus, state, clock, goals)
+    assert len(ctx.estops) == 1 and ctx.counters["goal_jump"] == len(goals)
+
+
+def test_a_goal_applied_or_a_hold_ends_a_run_of_refusals():
+    from services.winch import REFUSED_ESTOP_S, _GateState
+
+    wrong, good, p = [1.05, 1.0, 1.0], [1.0, 1.0, 1.0], 2_000_000
+    n = int(0.8 * REFUSED_ESTOP_S / GOAL_PERIOD)          # 0.2 s of refused goals, twice, in each case
+    for between in ("applied", "hold"):
+        ctx, bus, clock = _estop_ctx(), _GateBus(), _Clock()
+        state = _GateState(clock)
+        t = 1_000_000_000
+        goals = [(p, t + k * p, wrong) for k in range(n)]
+        goals.append((p, t + n * p, good if between == "applied" else None))
+        goals += [(p, t + (n + 1 + k) * p, wrong) for k in range(n)]
+        _feed(ctx, bus, state, clock, goals)
+        assert ctx.estops == [] and ctx.counters["goal_jump"] == 2 * n, between
+        # the control: the same 0.4 s without the goal or the hold between raises it
+        ctx, clock = _estop_ctx(), _Clock()
+        _feed(ctx, bus, _GateState(clock), clock, goals[:n] + goals[n + 1:])
+        assert len(ctx.estops) == 1, between
+
+
+def test_stamps_from_clocks_that_disagree_move_the_winch_no_faster():
+    """Goals 1 ms apart whose stamps alternate 45 ms ahead and behind (two publishers, or a clock that
+    steps): every stamp looks fresh and each forward one spans 50 ms, but the winch moves only as far as
+    the time that has really passed allows."""
+    from services.winch import STEP_SAFETY_FACTOR, _GateState
+
+    ctx, bus, clock = _estop_ctx(), _GateBus(), _Clock()
+    state = _GateState(clock)
+    t0, n = 10_000_000_000, 40
+    # a goal running away at 2 m/s (a wrong one): followed at the limit, the backward half refused as jumps
+    goals = [(1_000_000, t0 + (45_000_000 if k % 2 else -45_000_000) + k * 1_000_000, [1.0 + 0.002 * k, 1.0, 1.0])
+             for k in range(1, n + 1)]
+    held, *_ = _feed(ctx, bus, state, clock, goals)
+    moved = M_PER_TICK * held[0]
+    allowed = STEP_SAFETY_FACTOR * V_MAX * (n + GOAL_PERIOD * 1e3) * 1e-3    # the 40 ms, and the first period
+    assert moved <= allowed + M_PER_TICK, (moved, allowed)                  # 80 mm if each stamp were believed
+    assert moved > 0.25 * allowed                                             # it did follow
+
+
+def test_a_limit_below_one_tick_never_rounds_up_to_a_tick():
+    """Goals 60 us apart allow 29 us (0.6 tick) each: rounding to the nearest tick would move a tick a
+    goal (0.77 m/s); towards the goal sent, it moves none."""
+    from services.winch import _gate
+
+    ctx, bus = _gate_ctx(), _GateBus()
+    t0 = 1_000_000_000
+    held, *_ = _gate(ctx, bus, _goal(t0 + 60_000, [1.001, 1.0, 1.0]), [0, 0, 0], t0, None, "", [0, 0, 0], t0,
+                     V_MAX, GOAL_PERIOD, TIMEOUT)
+    assert held == [0, 0, 0] and ctx.counters["goal_clamped"] == 1
 
 
 def test_older_goals_are_dropped_unless_the_clock_stepped_back():

@@ -300,15 +300,33 @@ def test_fast_sync_read_reply_parsing_unstuffs_and_skips_a_late_status_packet():
         _parser([p.build_fast_status([(0, 1, data[1]), (0, 2, data[2]), (4, 3, data[3])])])._fast_blocks()
 
 
+def _goals_on_the_bus(srv) -> list[int]:
+    """Goal Position of each motor read over the bus itself: the replies come after every packet sent
+    before (a sync write has no reply, so the emulator's control channel could be read before it)."""
+    import dynamixel_sdk as sdk
+
+    port, ph = sdk.PortHandler(srv.path), sdk.PacketHandler(2.0)
+    assert port.openPort() and port.setBaudRate(1_000_000)
+    try:
+        out = []
+        for i in IDS:
+            value, result, error = ph.read4ByteTxRx(port, i, xm430.FIELDS["Goal_Position"].address)
+            assert result == sdk.COMM_SUCCESS and error == 0, (i, result, error)
+            out.append(value - (1 << 32) if value >= 1 << 31 else value)
+        return out
+    finally:
+        port.closePort()
+
+
 def test_hold_on_close_keeps_the_goals_not_the_present_positions(fresh):
     """The motors are on their way to the last goals (under load they would sit a servo error short of
     them): closing with "hold" leaves those goals, so nothing gives way when the service stops."""
     b = open_bus(fresh)
     start = b.read().ticks
-    goal = [t + 2000 for t in start]                  # half a turn: the motors take a while to get there
+    goal = [t + 20000 for t in start]                 # five turns: the motors take seconds to get there
     b.write_ticks(goal)
     b.close("hold")
-    assert [reg(fresh, i, "Goal_Position") for i in IDS] == goal
+    assert _goals_on_the_bus(fresh) == goal
     assert [reg(fresh, i, "Torque_Enable") for i in IDS] == [1, 1, 1]
     assert any(abs(reg(fresh, i, "Present_Position") - g) > 100 for i, g in zip(IDS, goal))   # still moving
 
@@ -328,3 +346,17 @@ def test_a_cycle_that_sent_nothing_is_a_bus_error_and_counts_no_goal(bus, fresh,
         bus.cycle_ticks([t + 5 for t in before])
     assert bus.goal_ticks == before and bus.last_write_ns == written
     assert [reg(fresh, i, "Goal_Position") for i in IDS] == list(before)
+
+
+def test_hold_on_close_with_the_torque_off_leaves_the_present_positions(fresh):
+    """Torque off, the cables may have moved since the last goals: closing with "hold" writes where they
+    are, so whoever turns the torque on next does not drive them back to stale goals."""
+    b = open_bus(fresh)
+    start = b.read().ticks
+    b.write_ticks([t + 20000 for t in start])         # five turns on the way, then the torque off
+    b.set_torque(False)
+    present = [reg(fresh, i, "Present_Position") for i in IDS]
+    b.close("hold")
+    assert _goals_on_the_bus(fresh) == present
+    assert [reg(fresh, i, "Torque_Enable") for i in IDS] == [0, 0, 0]
+    assert any(abs(p - (t + 20000)) > 100 for p, t in zip(present, start)), (present, start)
