@@ -53,10 +53,14 @@ def test_goal_steps_are_rate_limited(setup):
     ctl.arm()
     present = l2 - 0.05                                      # winches 5 cm away from what KVS will command
     assert ctl.start("kvs", 0.0, X, present) is None
-    np.testing.assert_allclose(ctl.last_goal, present)       # ramps from where the winches are
-    ctl.law.l2_goal = l2.copy()
-    goal, _ = ctl.tick(0.0, 0.01, Measurements(X=X, Xdot=np.zeros(3), l2=present), fresh(), present)
-    step = np.abs(goal - present).max()
+    np.testing.assert_allclose(ctl.last_goal, present)       # nothing sent yet: from where the winches are
+    m = Measurements(X=X, Xdot=np.zeros(3), l2=present)
+    ctl.tick(0.0, 0.01, m, fresh(), present)                 # the start's blend begins (see the blend test)
+    ctl.tick(0.6, 0.01, m, fresh(), present)                 # ... and is over
+    before = ctl.last_goal.copy()
+    ctl.law.l2_goal = before + 0.05                          # 5 cm away at once
+    goal, _ = ctl.tick(0.61, 0.01, m, fresh(), present)
+    step = np.abs(goal - before).max()
     assert step <= ctl.limits.max_cable_speed_mps * 0.01 + 1e-12
     assert ctl.clamps >= 1
 
@@ -250,3 +254,181 @@ def test_teleop_ramp_state_is_what_the_law_applies_and_pause_restarts_from_rest(
     _apply_command(ctx, ctl, SimpleNamespace(action="resume", mode="", args={}), 0.42, X, l2)
     ctl.tick(0.43, 0.01, Measurements(X=X, Xdot=np.zeros(3), l2=l2, teleop=turbo), fresh(), l2)
     assert ctl.teleop_v[0] <= ctl.limits.max_acceleration[0] * 0.01 + 1e-12   # resumes with a ramp
+
+
+def _run_a_while(ctl, X, l2, n=20):
+    m = Measurements(X=X, Xdot=np.zeros(3), l2=l2)
+    goal = None
+    for k in range(n):
+        goal, mode = ctl.tick(0.6 + 0.01 * k, 0.01, m, fresh(), l2)
+        assert mode == "position"
+    return goal
+
+
+def test_start_hold_while_a_law_runs_holds_at_the_goal_last_sent(setup):
+    """``start hold`` is a hold: the goals freeze where they were last sent (not at an older hold's) and
+    the service disarms."""
+    r, ctl, X, l2 = setup
+    ctl.tick(0.0, 0.01, Measurements(X=X, Xdot=np.zeros(3), l2=l2), fresh(), l2)   # an earlier hold at l2
+    ctl.arm()
+    assert ctl.start("ikc", 0.0, X, l2) is None
+    last = _run_a_while(ctl, X, l2, n=150)                  # 1.5 s along the square: away from l2
+    assert np.abs(last - l2).max() > 0.005
+    assert ctl.start("hold", 2.1, X, l2) is None
+    goal, mode = ctl.tick(2.11, 0.01, Measurements(X=X, Xdot=np.zeros(3), l2=l2), fresh(), l2)
+    assert mode == "hold" and not ctl.armed and "start hold" in ctl.hold_cause
+    np.testing.assert_allclose(goal, last)
+
+
+def test_a_law_starts_from_the_goal_last_sent_not_the_present_positions(setup):
+    """Holding at goal G, the winches sag a servo error short of it. A start ramps from G (what the
+    winches hold), and a hold before the law's first goal keeps G: taking the present positions would
+    let the cables give way by the servo error."""
+    r, ctl, X, l2 = setup
+    m = Measurements(X=X, Xdot=np.zeros(3), l2=l2)
+    held, _ = ctl.tick(0.0, 0.01, m, fresh(), l2)           # holding at l2, sent
+    present = l2 - 0.003                                     # 3 mm of servo error under load
+    ctl.arm()
+    assert ctl.start("dvs", 0.1, X, present) is None
+    goal, mode = ctl.tick(0.11, 0.01, m, {"pose": 0.5, "velocity": 0.001, "winch": 0.001}, present)
+    assert mode == "hold"                                    # stale pose before the first goal
+    np.testing.assert_allclose(goal, held)
+    ctl.arm()
+    assert ctl.start("dvs", 0.2, X, present) is None
+    goal, mode = ctl.tick(0.21, 0.01, m, fresh(), present)
+    assert mode == "position"
+    assert np.abs(goal - held).max() <= ctl.limits.max_cable_speed_mps * 0.01 + 1e-12   # one step from G
+
+
+def test_bad_start_arguments_are_refused_and_the_service_goes_on(setup):
+    r, ctl, X, l2 = setup
+    ctl.arm()
+    for args in ({"speed_mps": 0}, {"side_m": 0}, {"side_m": "nan"}, {"settle_s": 1e9}, {"settle_s": 59.0}, {"settle_s": -1},
+                 {"side_m": 0.05, "speed_mps": 1e-5}, {"winch_lag_s": "nan"}, {"winch_lag_s": -0.1},
+                 {"speed_mps": "fast"}, {"Kpx": "1,nan,1"}, {"settle_s": True}, {"side_m": "0_1"}):
+        reason = ctl.start("dvs", 0.0, X, l2, args)
+        assert reason and reason.startswith("refused"), (args, reason)
+        assert ctl.law is None and ctl.mode == "hold", args
+    assert ctl.start("ikc", 0.0, X, l2, {"settle_s": 1e9}).startswith("refused")
+    assert ctl.start("dvs", 0.0, X, l2, {"side_m": 0.05, "speed_mps": 0.02}) is None       # good ones pass
+
+
+def test_a_law_starts_only_from_fresh_inputs_and_live_services(setup):
+    from services.control import _start_inputs
+
+    r, ctl, X, l2 = setup
+    lim = ctl.limits
+    assert _start_inputs(fresh(), lim, X, True, l2)[0] is X
+    X0, l20, stale = _start_inputs({"pose": 30.0, "velocity": 0.001, "winch": 0.001}, lim, X, True, l2)
+    assert X0 is None and l20 is l2 and stale == {"pose"}   # the camera died 30 s ago: no pose to start from
+    assert _start_inputs(fresh(), lim, X, False, l2)[0] is None           # an invalid pose neither
+    assert _start_inputs({"pose": 0.001, "winch": 1.0}, lim, X, True, l2)[1:] == (None, {"velocity", "winch"})
+    ctl.arm()
+    assert "needs a pose" in ctl.start("ikc", 0.0, None, l2)
+    assert "teleop needs" in ctl.start("teleop", 0.0, None, None)      # not from a home pose
+    assert ctl.start("ikc", 0.0, X, l2, stale={"winch"}) == "refused: no fresh winch"
+    assert ctl.start("dvs", 0.0, X, l2, stale={"velocity"}) == "refused: no fresh velocity"
+    assert ctl.start("ikc", 0.0, X, l2, stale={"velocity"}) is None        # IKC needs no velocity
+    ctl.arm()
+    assert ctl.start("dvs", 0.0, X, l2, absent={"imu"}) == "refused: service lost: imu"
+    assert ctl.start("ikc", 0.0, X, l2, absent={"imu", "teleop"}) is None    # IKC needs the winch only
+    ctl.arm()
+    assert "service lost: teleop" in ctl.start("teleop", 0.0, X, l2, absent={"teleop"})
+
+
+def test_messages_stamped_in_the_future_are_stale():
+    from types import SimpleNamespace
+
+    from services.control import FUTURE_TOLERANCE_S, _age
+
+    now = 10**18
+    msg = lambda dt_s: SimpleNamespace(stamp_ns=now + int(dt_s * 1e9))
+    assert _age(msg(2.0), now) == math.inf                   # a clock 2 s ahead: never "fresh"
+    assert _age(msg(0.5 * FUTURE_TOLERANCE_S), now) == 0.0   # clock jitter between hosts
+    assert _age(msg(-0.02), now) == pytest.approx(0.02)
+
+
+def test_after_a_winch_restart_the_hold_takes_the_new_positions(setup):
+    r, ctl, X, l2 = setup
+    m = Measurements(X=X, Xdot=np.zeros(3), l2=l2)
+    ctl.tick(0.0, 0.01, m, fresh(), l2)
+    ctl.hold("service lost: winch")
+    restarted = l2 - 0.002                                   # where the new winch process holds
+    ctl.forget_goals()
+    ctl.hold("e-stop (winch: bus)")                          # a hold after it takes nothing stale either
+    goal, mode = ctl.tick(0.1, 0.01, m, {"pose": 0.001, "velocity": 0.001, "winch": 5.0}, l2)
+    assert goal is None                                      # only the old process's stale state: nothing
+    goal, mode = ctl.tick(0.2, 0.01, m, fresh(), restarted)
+    assert mode == "hold"
+    np.testing.assert_allclose(goal, restarted)
+
+
+def test_event_mode_skips_only_poses_whose_next_frame_came_during_the_tick():
+    from services.control import _RunningMin, _waited_behind
+
+    frame, lat = 2_000_000, 700_000                          # 500 fps, 0.7 ms exposure -> decoded here
+    offset = 5 * 10**9                                       # the camera host's clock 5 s behind this one
+    floor = _RunningMin(500_000_000)
+    # steady: poses every frame, each decoded 0.7-1.0 ms after its exposure, ticks of 0.3 ms: none skipped
+    end, skipped = None, 0
+    for k in range(200):
+        stamp = 10**18 + k * frame
+        recv = stamp + offset + lat + (k % 4) * 100_000
+        floor.add(recv - stamp, recv)
+        if _waited_behind(stamp, floor.value, end, frame):
+            skipped += 1
+            continue
+        end = recv + 300_000
+    assert skipped == 0 and floor.value == offset + lat
+    # a burst: the link stalls 20 ms, then the 10 poses exposed meanwhile are decoded at once (0.3 ms ticks
+    # on each would catch up at several times the cable speed): one tick for the burst, then the live ones
+    base, ticked = 10**18 + 200 * frame, []
+    for k in range(14):
+        stamp = base + k * frame
+        recv = max(base + 20_000_000, stamp) + offset + lat + k * 10_000
+        floor.add(recv - stamp, recv)
+        if not _waited_behind(stamp, floor.value, end, frame):
+            ticked.append(k)
+            end = recv + 300_000
+    assert ticked == [0, 10, 11, 12, 13], ticked
+    assert not _waited_behind(base, floor.value, None, frame)
+
+
+def test_the_delivery_floor_follows_a_clock_step_within_two_windows():
+    from services.control import _RunningMin
+
+    floor, w = _RunningMin(500_000_000), 500_000_000
+    for k in range(100):
+        floor.add(1_000_000, k * 10_000_000)
+    for k in range(100, 300):                                # the camera's clock 3 s back: delays + 3 s
+        floor.add(3_001_000_000, k * 10_000_000)
+    assert floor.value == 3_001_000_000 and 300 * 10_000_000 - 100 * 10_000_000 <= 4 * w
+
+
+def test_a_start_blends_the_model_offset_out_instead_of_closing_it_at_full_speed(setup):
+    """Teleop from winch positions 2 mm off the model's: the first goals move from the goal last sent
+    towards the law's at the blend's pace (not at the winches' full speed), and reach it after
+    START_BLEND_S."""
+    from services.control import START_BLEND_S
+
+    r, ctl, X, l2 = setup
+    sent = l2 + 0.002
+    ctl.tick(0.0, 0.01, Measurements(X=X, Xdot=np.zeros(3), l2=sent), fresh(), sent)   # holding at ``sent``
+    ctl.arm()
+    assert ctl.start("teleop", 0.1, X, sent) is None
+    m = Measurements(X=X, Xdot=np.zeros(3), l2=sent, teleop=np.zeros(3))
+    prev, steps, goal = ctl.last_goal.copy(), [], None
+    for k in range(int(1.2 * START_BLEND_S / 0.01)):
+        goal, mode = ctl.tick(0.1 + 0.01 * k, 0.01, m, fresh(), sent)
+        assert mode == "position"
+        steps.append(np.abs(goal - prev).max())
+        prev = goal
+    peak = 0.002 * math.pi / (2 * START_BLEND_S) * 0.01      # the raised cosine's fastest step
+    assert max(steps) <= peak * 1.05 + 1e-9 < 0.2 * ctl.limits.max_cable_speed_mps * 0.01
+    np.testing.assert_allclose(goal, ctl.law.step(0.0, m).l2_goal, atol=1e-9)   # the law's own goal
+    assert np.abs(goal - sent).max() > 0.0015
+
+
+def test_start_hold_holds_armed_or_not(setup):
+    r, ctl, X, l2 = setup
+    assert ctl.start("hold", 0.0, X, l2) is None and ctl.mode == "hold" and "start hold" in ctl.hold_cause

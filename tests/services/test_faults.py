@@ -558,6 +558,16 @@ def test_winch_killed_and_restarted(tmp_path):
         up_s = (r.wstate.snapshot()[-1][1] - t_restart) * 1e-9
         st = r.status.wait(lambda it: it and it[-1][0] > t_restart + 300_000_000 and it[-1], 5.0)
         assert st[1] == "hold" and not st[2], st
+        # the new process holds where the motors were when it started: the control's hold goals follow it
+        # (the next law ramps from there), no longer the goal it sent to the old process
+        first = next(pp for _, s_, pp in r.wstate.snapshot() if s_ > t_restart)
+        t_now = time.time_ns()
+        assert r.goals.wait(lambda it: it and it[-1][0] > t_now, 5.0)
+        new_hold = r.goals.snapshot()[-1]
+        print(f"winch restart: control's hold goal {1e3 * float(np.abs(new_hold[2] - first).max()):.3f} mm from "
+              f"the new process's first positions, {1e3 * float(np.abs(new_hold[2] - after[-1][2]).max()):.3f} mm "
+              "from the hold goal before")
+        assert new_hold[3] == "hold" and float(np.abs(new_hold[2] - first).max()) < MAX_GOAL_MOVE_M + 1e-4
         t_arm = r.start_dvs()
         w0 = [pp for _, s_, pp in r.wstate.snapshot() if s_ <= t_arm][-1]
         assert r.wstate.wait(lambda it: float(np.abs(it[-1][2] - w0).max()) > 2e-3, 10.0), \

@@ -240,6 +240,12 @@ def test_fuzzed_inputs_are_rejected_and_nothing_moves(tmp_path):
                     wc1 = h[-1][3]
                     break
             refused = {k: wc1.get(k, 0) - wc0.get(k, 0) for k in ("goal_jump", "goal_stale", "goals_applied")}
+        if cc1.get("refused", 0) - cc0.get("refused", 0) < 1:
+            # the status read may have been published before the tick that applied the start command
+            got = r.health.wait(lambda it: next((x for x in reversed(it) if x[1] == "control" and x[0] > t_end
+                                                 and x[3].get("refused", 0) > cc0.get("refused", 0)), None), 5.0)
+            if got:
+                cc1 = got[3]
         print(f"fuzz: winch counters {refused}" + (f" (after {topped_up} more far goals)" if topped_up else "")
               + f"; control refused starts {cc1.get('refused', 0) - cc0.get('refused', 0)}")
         assert refused["goal_jump"] >= 1 and refused["goal_stale"] >= 1
