@@ -13,8 +13,8 @@ State machine
   pose or winch positions that are not fresh (or a pose that is not valid), while a service the law
   needs was lost (camera, imu, winch, teleop: seen alive once, absent now), or with an argument that is
   not a finite number in its range (a trajectory of at most `MAX_TRAJECTORY_S`). Any error building a
-  law is a refusal, never the service's end. After the winch service restarted (it holds where the
-  motors were), the next goals start from its positions.
+  law is a refusal, never the service's end. After the winch service restarted, the goals start from
+  the goal its state reports (``WinchState.goal_m``: what the winches hold).
 - A message stamped more than `FUTURE_TOLERANCE_S` ahead of the local clock is stale (hosts' clocks out
   of sync): its age would otherwise read as zero.
 - Any doubt ends in HOLD with a cause (stale or invalid pose/velocity/winch state, a dead service, an
@@ -129,12 +129,13 @@ class Controller:
         self.armed = False
         self.hold_cause = cause
 
-    def forget_goals(self) -> None:
-        """The winch service restarted: it holds where the motors were, so the goal last sent is no
-        longer what the winches hold; holding, the next tick takes the present positions."""
-        self.last_goal = None
+    def adopt_winch_goals(self, goal_m=None) -> None:
+        """The winch service restarted: what the winches hold is its goal ``goal_m`` (the WinchState's:
+        the goals the motors kept, or their positions when it started), no longer the goal last sent;
+        without one, the next holding tick takes the present positions from a fresh winch state."""
+        self.last_goal = None if goal_m is None else np.array(goal_m, float)
         if self.law is None:
-            self.held_goal = None
+            self.held_goal = None if goal_m is None else np.array(goal_m, float)
 
     def arm(self) -> None:
         if not self.armed:
@@ -429,7 +430,8 @@ def run(ctx: ServiceContext) -> None:
     watcher = AliveWatcher(ctx.session, name)
     watched = set()                    # services seen alive once: losing one of them holds
     seen = set()                       # services seen alive once: a law needing one lost since is refused
-    winch_lost = [False]               # the winch service was lost: its new process holds where it started
+    winch_lost = [False]               # the winch service was lost: a new process holds its own goals
+    winch_back_ns = [None]             # when it came back: its first state after that gives them
     rate_hz = r.config["control"]["rate_hz"]
     period = 1.0 / rate_hz
     spin_s = float(svc.get("spin_us", 0.0)) * 1e-6
@@ -479,10 +481,12 @@ def run(ctx: ServiceContext) -> None:
                 ctx.log.warning("teleop service lost (not in use)")
                 dead = None
         if winch_lost[0] and "winch" in alive:
-            # a new winch process holds where the motors were when it started, not at the goals this
-            # service last sent: the next goals start from its positions
-            winch_lost[0] = False
-            ctl.forget_goals()
+            winch_lost[0], winch_back_ns[0] = False, now_w
+        if winch_back_ns[0] is not None and w is not None and w.stamp_ns > winch_back_ns[0]:
+            # a new winch process holds its own goals (the motors' if they kept their torque, else their
+            # positions when it started), not necessarily those this service last sent: from its state
+            winch_back_ns[0] = None
+            ctl.adopt_winch_goals(w.goal_m)
         # ---- commands
         with lock:
             pending, commands[:] = list(commands), []

@@ -284,8 +284,14 @@ def run(ctx) -> None:
         return
     stats = _CycleStats()
     try:
-        reading = bus.hold()
-        held = list(reading.ticks)          # Goal Position ticks written every cycle
+        if bus.warm_start:
+            # the service restarted with the motors powered and holding: keep their goals (the present
+            # positions sit a servo error short of them under load)
+            reading = _read_any(bus)
+            held = list(bus.goal_ticks)     # Goal Position ticks written every cycle
+        else:
+            reading = bus.hold()
+            held = list(reading.ticks)
         held_stamp: int | None = None       # stamp of the goal behind ``held`` (None: a hold)
         ref_stamp: int | None = None        # stamp of the last goal considered, applied or refused (step limit)
         cause = "start"                     # why the service holds: start, estop, fault, '' (following)
@@ -303,8 +309,10 @@ def run(ctx) -> None:
         read_at = -math.inf                 # event-driven: when the next read falls due (monotonic s)
         g.held, g.held_stamp, g.cause, g.ref_stamp = held, held_stamp, cause, ref_stamp
         log.info("winch bus up on %s: ids %s, %.0f Hz%s, max goal step %.2f mm per goal period; Fast Sync Read "
-                 "%s", port, w.ids, cfg["rate_hz"], " and at each new goal" if event_driven else "",
-                 1e3 * max_goal_step_m(v_max, goal_period), bus.fast_sync_read_note)
+                 "%s; %s", port, w.ids, cfg["rate_hz"], " and at each new goal" if event_driven else "",
+                 1e3 * max_goal_step_m(v_max, goal_period), bus.fast_sync_read_note,
+                 "warm start: the motors kept their torque and goals" if bus.warm_start else
+                 "cold start: torque on at the present positions")
         ctx.counters["fast_sync_read"] = int(bus.fast_sync_read)
         ctx.ready()
         while not ctx.stop.is_set():
@@ -455,7 +463,8 @@ def run(ctx) -> None:
                                   velocity_mps=reading.velocity_mps, current_A=reading.current_A,
                                   error_bits=[int(b) for b in reading.error_bits],
                                   torque=bool(torque and not any(reading.error_bits) and not faulted),
-                                  goal_stamp_ns=held_stamp, written_ns=written_ns, goal_source_ns=written_source)
+                                  goal_stamp_ns=held_stamp, written_ns=written_ns, goal_source_ns=written_source,
+                                  goal_m=bus.ticks_to_l2(bus.goal_ticks))
                     ctx.count("cycles")
                     if ctx.counters["cycles"] % STATS_EVERY == 0:
                         _update_counters(ctx, bus, stats, rate)

@@ -226,6 +226,8 @@ WINCH_STATE = Schema("WinchState", 1, (
     F("written_ns", "int", required=False, **_STAMP, doc="wall time the first write of goal_stamp_ns's goal completed"),
     F("goal_source_ns", "int", required=False, **_STAMP,
       doc="source_ns of that goal: written_ns - goal_source_ns is the measurement -> bus latency"),
+    F("goal_m", "array", "n", required=False, unit="m",
+      doc="the Goal Position the motors were last sent, as cable lengths: what the winches hold"),
 ), doc="Present state of the winches read from the Dynamixel bus.")
 
 CONTROL_STATUS = Schema("ControlStatus", 1, (

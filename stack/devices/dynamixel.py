@@ -256,7 +256,10 @@ class WinchBus:
     Opening the bus (in the constructor): open the port at ``baud``; ping every ID and check its
     Model Number; torque off; Operating Mode 4 (extended position); Return Delay Time 0; Velocity I/P
     Gains and Position P Gain; Bus Watchdog (cleared, then set if ``bus_watchdog_s``); Goal Position
-    = Present Position; torque on. The motors therefore hold where they are.
+    = Present Position; torque on. The motors therefore hold where they are. A warm start
+    (`warm_start`: every motor found with its torque on, in extended position mode, Return Delay Time
+    0, as a service that restarted leaves them) skips the torque off and the EEPROM writes and keeps
+    each motor's Goal Position: the robot stays held, exactly where it was.
 
     Reads: one GroupSyncRead of Present Current, Velocity and Position, answered by a status packet per
     motor; or, with ``fast_sync_read``, the same request as a Fast Sync Read (instruction 0x8A of
@@ -346,6 +349,9 @@ class WinchBus:
         self.last_write_ns: int | None = None     # wall ns the last Goal Position write left
         self.fast_sync_read = False
         """Whether `read` uses Fast Sync Read (decided at the initialisation, see the class docstring)."""
+        self.warm_start = False
+        """Whether the motors were found powered and holding (torque on, extended position mode, return
+        delay 0): then their torque stayed on and their Goal Position is kept (see `_initialise`)."""
         self.fast_sync_read_note = "off (not asked for)" if fast_sync_read is False else ""
         self.port_name = str(port)
         self._port = _waiting_port_handler(sdk, self.port_name)
@@ -486,9 +492,17 @@ class WinchBus:
                 bits = self._read(i, "Hardware_Error_Status")
                 self._note_error(i, bits)
                 raise MotorFault({i: bits})
-        self._write_all("Torque_Enable", 0)
-        self._write_all("Operating_Mode", int(OperatingMode.EXTENDED_POSITION))
-        self._write_all("Return_Delay_Time", 0)
+        # a restart of the service with the motors powered and holding the robot (torque on, already set
+        # up): their EEPROM needs no write, so their torque stays on and they keep their goals; turning it
+        # off to write the EEPROM would let the robot down on the brakes (or let it fall without them)
+        self.warm_start = bool(torque_on) and all(
+            self._read(i, "Torque_Enable") == 1
+            and self._read(i, "Operating_Mode") == int(OperatingMode.EXTENDED_POSITION)
+            and self._read(i, "Return_Delay_Time") == 0 for i in self.ids)
+        if not self.warm_start:
+            self._write_all("Torque_Enable", 0)
+            self._write_all("Operating_Mode", int(OperatingMode.EXTENDED_POSITION))
+            self._write_all("Return_Delay_Time", 0)
         for name, value in (("Velocity_I_Gain", vi), ("Velocity_P_Gain", vp), ("Position_P_Gain", pp)):
             if value is not None:
                 self._write_all(name, int(value))
@@ -497,11 +511,14 @@ class WinchBus:
         if fast is not False:
             self._probe_fast_sync_read(reading, required=fast is True)
         for i, t in zip(self.ids, reading.ticks):
+            if self.warm_start:
+                t = self._read(i, "Goal_Position")   # what the motor holds: written again as it is
             self._goal_ticks[i] = t
             self._writer.addParam(i, list(_F_GOAL.encode(t)))
             self._write(i, "Goal_Position", t)
-        if torque_on:
+        if torque_on and not self.warm_start:
             self.set_torque(True)
+        self.torque = self.torque or self.warm_start
         if watchdog_s is not None:
             self._write_all("Bus_Watchdog", self._watchdog_units())
 

@@ -348,17 +348,28 @@ def test_messages_stamped_in_the_future_are_stale():
     assert _age(msg(-0.02), now) == pytest.approx(0.02)
 
 
-def test_after_a_winch_restart_the_hold_takes_the_new_positions(setup):
+def test_after_a_winch_restart_the_goals_are_what_the_new_process_holds(setup):
     r, ctl, X, l2 = setup
     m = Measurements(X=X, Xdot=np.zeros(3), l2=l2)
     ctl.tick(0.0, 0.01, m, fresh(), l2)
     ctl.hold("service lost: winch")
-    restarted = l2 - 0.002                                   # where the new winch process holds
-    ctl.forget_goals()
+    kept = l2 + 0.001                                        # the goals the new process reports holding
+    ctl.adopt_winch_goals(kept)
+    goal, mode = ctl.tick(0.1, 0.01, m, fresh(), l2 - 0.002)
+    assert mode == "hold"
+    np.testing.assert_allclose(goal, kept)
+    ctl.arm()                                                # and a law ramps from there
+    assert ctl.start("dvs", 0.2, X, l2 - 0.002) is None
+    goal, _ = ctl.tick(0.21, 0.01, m, fresh(), l2 - 0.002)
+    assert np.abs(goal - kept).max() <= ctl.limits.max_cable_speed_mps * 0.01 + 1e-12
+    # a winch state without the goal: the positions of a fresh state, never a stale one
+    ctl.hold("service lost: winch")
+    restarted = l2 - 0.002
+    ctl.adopt_winch_goals(None)
     ctl.hold("e-stop (winch: bus)")                          # a hold after it takes nothing stale either
-    goal, mode = ctl.tick(0.1, 0.01, m, {"pose": 0.001, "velocity": 0.001, "winch": 5.0}, l2)
+    goal, mode = ctl.tick(0.3, 0.01, m, {"pose": 0.001, "velocity": 0.001, "winch": 5.0}, l2)
     assert goal is None                                      # only the old process's stale state: nothing
-    goal, mode = ctl.tick(0.2, 0.01, m, fresh(), restarted)
+    goal, mode = ctl.tick(0.4, 0.01, m, fresh(), restarted)
     assert mode == "hold"
     np.testing.assert_allclose(goal, restarted)
 

@@ -111,6 +111,7 @@ class Rig:
         m = r.msg
         self.wstate.append((r.recv_ns, int(m.stamp_ns), np.array(m.position_m)))
         self.sources.append((int(m.stamp_ns), m.goal_source_ns, m.written_ns))
+        self.wgoals.append((int(m.stamp_ns), None if m.goal_m is None else np.array(m.goal_m)))
 
     def start(self):
         self.stack.start(wait_alive_s=60.0)
@@ -121,6 +122,7 @@ class Rig:
         self.goals, self.poses, self.status, self.wstate, self.health, self.alive_log, self.truth = (
             Log() for _ in range(7))
         self.sources = Log()        # winch state: (stamp_ns, goal_source_ns, written_ns)
+        self.wgoals = Log()         # winch state: (stamp_ns, goal_m)
         self.goal_sources = Log()   # winch goal: (recv_ns, stamp_ns, mode, source_ns)
         self.subs = [
             transport.Latest(s, M.winch_goal(n), M.WINCH_GOAL, dims=dims, on_message=self._on_goal),
@@ -558,16 +560,17 @@ def test_winch_killed_and_restarted(tmp_path):
         up_s = (r.wstate.snapshot()[-1][1] - t_restart) * 1e-9
         st = r.status.wait(lambda it: it and it[-1][0] > t_restart + 300_000_000 and it[-1], 5.0)
         assert st[1] == "hold" and not st[2], st
-        # the new process holds where the motors were when it started: the control's hold goals follow it
-        # (the next law ramps from there), no longer the goal it sent to the old process
-        first = next(pp for _, s_, pp in r.wstate.snapshot() if s_ > t_restart)
+        # the motors kept their torque (a warm start): the new process holds the goals they kept, and
+        # the control's hold goals are the goals its state reports (the next law ramps from there)
+        kept = next(g for s_, g in r.wgoals.snapshot() if s_ > t_restart)
         t_now = time.time_ns()
         assert r.goals.wait(lambda it: it and it[-1][0] > t_now, 5.0)
         new_hold = r.goals.snapshot()[-1]
-        print(f"winch restart: control's hold goal {1e3 * float(np.abs(new_hold[2] - first).max()):.3f} mm from "
-              f"the new process's first positions, {1e3 * float(np.abs(new_hold[2] - after[-1][2]).max()):.3f} mm "
-              "from the hold goal before")
-        assert new_hold[3] == "hold" and float(np.abs(new_hold[2] - first).max()) < MAX_GOAL_MOVE_M + 1e-4
+        print(f"winch restart: goals kept {1e3 * float(np.abs(kept - after[-1][2]).max()):.3f} mm from the hold "
+              f"goal before; control's hold goal {1e3 * float(np.abs(new_hold[2] - kept).max()):.4f} mm from them")
+        assert any(ln.startswith("[winch2]") and "warm start" in ln for ln in r.lines), r.lines[-20:]
+        assert new_hold[3] == "hold"
+        np.testing.assert_allclose(new_hold[2], kept, atol=1e-9)
         t_arm = r.start_dvs()
         w0 = [pp for _, s_, pp in r.wstate.snapshot() if s_ <= t_arm][-1]
         assert r.wstate.wait(lambda it: float(np.abs(it[-1][2] - w0).max()) > 2e-3, 10.0), \

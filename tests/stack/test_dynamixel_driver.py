@@ -360,3 +360,29 @@ def test_hold_on_close_with_the_torque_off_leaves_the_present_positions(fresh):
     assert _goals_on_the_bus(fresh) == present
     assert [reg(fresh, i, "Torque_Enable") for i in IDS] == [0, 0, 0]
     assert any(abs(p - (t + 20000)) > 100 for p, t in zip(present, start)), (present, start)
+
+
+def test_a_restart_with_the_motors_holding_keeps_their_torque_and_goals(fresh):
+    """The service restarts (the motors powered, torque on, set up by the last run): opening the bus
+    again writes no EEPROM, so the torque never goes off, and each motor keeps the goal it holds (here
+    still on its way to it) rather than taking its present position."""
+    b = open_bus(fresh)
+    assert not b.warm_start                           # a fresh emulator: torque off, a cold start
+    start = b.read().ticks
+    goal = [t + 20000 for t in start]
+    b.write_ticks(goal)
+    b.close("hold")
+    b2 = open_bus(fresh)
+    try:
+        assert b2.warm_start and b2.torque
+        assert list(b2.goal_ticks) == goal and _goals_on_the_bus(fresh) == goal
+        assert any(abs(reg(fresh, i, "Present_Position") - g) > 100 for i, g in zip(IDS, goal))   # moving on
+    finally:
+        b2.close("torque_off")
+    b3 = open_bus(fresh)                              # after a torque-off exit: a cold start again
+    try:
+        assert not b3.warm_start
+        present = [reg(fresh, i, "Present_Position") for i in IDS]
+        assert list(b3.goal_ticks) == present
+    finally:
+        b3.close("torque_off")

@@ -22,7 +22,7 @@ SAMPLES = {
     "Velocity": dict(Xdot=[0.01, -0.02, 0.1], flags=m.VELOCITY_FLAGS["bias_estimating"]),
     "WinchGoal": dict(l2=[1.0, 1.1, 1.2], mode="position"),
     "WinchState": dict(position_m=[1.0, 1.1, 1.2], velocity_mps=[0.0, 0.01, -0.01],
-                       current_A=[0.2, 0.3, 0.25], error_bits=[0, 0, 4], torque=True),
+                       current_A=[0.2, 0.3, 0.25], error_bits=[0, 0, 4], torque=True, goal_m=[1.0, 1.1, 1.2]),
     "ControlStatus": dict(mode="dvs", armed=True, hold_cause="", tensions=[10.0, 12.0, 11.0], tensions_est=[11.0, 12.5, -1.0],
                           clamps=2, overruns=0, period_s=0.01, step_s=2.1e-4, lateness_s=5e-5,
                           counters={"poses": 1000, "stale_pose": 3}, X_ref=[0.1, -0.1, 0.0],
@@ -82,7 +82,7 @@ def test_round_trip(name):
         assert_same(msg[k], want)
         assert_same(getattr(msg, k), want)
     for f in schema.fields:
-        if f.kind == "array":
+        if f.kind == "array" and (f.required or f.name in SAMPLES[name]):
             assert msg[f.name].dtype == np.float64 and not msg[f.name].flags.writeable
     with pytest.raises(AttributeError):
         msg.seq = 1
@@ -302,3 +302,11 @@ def test_schema_declarations_are_checked():
         m.F("a", "array")
     with pytest.raises(ValueError, match="kind"):
         m.F("a", "complex")
+
+
+def test_an_absent_optional_array_reads_none():
+    sample = {k: v for k, v in SAMPLES["WinchState"].items() if k != "goal_m"}
+    msg = m.decode(m.WINCH_STATE, enc(m.WINCH_STATE, **sample))
+    assert msg.goal_m is None
+    with pytest.raises(m.MessageError, match="goal_m"):
+        enc(m.WINCH_STATE, **dict(sample, goal_m=[1.0, float("nan"), 1.0]))
