@@ -314,6 +314,10 @@ def run(ctx) -> None:
                  "warm start: the motors kept their torque and goals" if bus.warm_start else
                  "cold start: torque on at the present positions")
         ctx.counters["fast_sync_read"] = int(bus.fast_sync_read)
+        if bus.goals_reset:
+            ctx.counters["warm_goals_reset"] = len(bus.goals_reset)
+            log.warning("warm start: motor(s) %s were far from their goals (blocked or moved): holding where "
+                        "they are", bus.goals_reset)
         ctx.ready()
         while not ctx.stop.is_set():
             with bus_lock:                      # the goal's receiving thread writes only when free

@@ -227,7 +227,7 @@ WINCH_STATE = Schema("WinchState", 1, (
     F("goal_source_ns", "int", required=False, **_STAMP,
       doc="source_ns of that goal: written_ns - goal_source_ns is the measurement -> bus latency"),
     F("goal_m", "array", "n", required=False, unit="m",
-      doc="the Goal Position the motors were last sent, as cable lengths: what the winches hold"),
+      doc="the Goal Position the motors were last sent, as cable lengths: what the winches hold (torque on)"),
 ), doc="Present state of the winches read from the Dynamixel bus.")
 
 CONTROL_STATUS = Schema("ControlStatus", 1, (

@@ -250,6 +250,12 @@ def _waiting_port_handler(sdk, port_name: str):
     return WaitingPortHandler(port_name)
 
 
+WARM_GOAL_MAX_TICKS = 512
+"""A warm start keeps a motor's Goal Position only within this of its Present Position (pulses; an
+eighth of a turn, 24 mm of PiSaRo2's cable): farther, the motor was blocked or moved, and it holds
+where it is."""
+
+
 class WinchBus:
     """The winches of one robot on one Dynamixel bus (XM430-W210-R, extended position mode).
 
@@ -259,7 +265,9 @@ class WinchBus:
     = Present Position; torque on. The motors therefore hold where they are. A warm start
     (`warm_start`: every motor found with its torque on, in extended position mode, Return Delay Time
     0, as a service that restarted leaves them) skips the torque off and the EEPROM writes and keeps
-    each motor's Goal Position: the robot stays held, exactly where it was.
+    each motor's Goal Position (within `WARM_GOAL_MAX_TICKS` of its position): the robot stays held,
+    exactly where it was. Leave the motors' Startup Configuration at 0 (torque off at power-up): a
+    motor powered up with its torque on would pass for warm with its multi-turn count lost.
 
     Reads: one GroupSyncRead of Present Current, Velocity and Position, answered by a status packet per
     motor; or, with ``fast_sync_read``, the same request as a Fast Sync Read (instruction 0x8A of
@@ -352,6 +360,9 @@ class WinchBus:
         self.warm_start = False
         """Whether the motors were found powered and holding (torque on, extended position mode, return
         delay 0): then their torque stayed on and their Goal Position is kept (see `_initialise`)."""
+        self.goals_reset: list[int] = []
+        """Warm start: the motors whose Goal Position was more than `WARM_GOAL_MAX_TICKS` from their
+        position (a blocked winch, a motor moved by hand): set to their position instead."""
         self.fast_sync_read_note = "off (not asked for)" if fast_sync_read is False else ""
         self.port_name = str(port)
         self._port = _waiting_port_handler(sdk, self.port_name)
@@ -510,9 +521,14 @@ class WinchBus:
         reading = self.read()
         if fast is not False:
             self._probe_fast_sync_read(reading, required=fast is True)
+        self.goals_reset: list[int] = []
         for i, t in zip(self.ids, reading.ticks):
             if self.warm_start:
-                t = self._read(i, "Goal_Position")   # what the motor holds: written again as it is
+                goal = self._read(i, "Goal_Position")   # what the motor holds: written again as it is,
+                if abs(goal - t) <= WARM_GOAL_MAX_TICKS:  # unless it is far from where the motor is
+                    t = goal
+                else:                                     # (blocked, or moved): hold where it is
+                    self.goals_reset.append(i)
             self._goal_ticks[i] = t
             self._writer.addParam(i, list(_F_GOAL.encode(t)))
             self._write(i, "Goal_Position", t)

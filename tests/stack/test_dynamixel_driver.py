@@ -366,17 +366,24 @@ def test_a_restart_with_the_motors_holding_keeps_their_torque_and_goals(fresh):
     """The service restarts (the motors powered, torque on, set up by the last run): opening the bus
     again writes no EEPROM, so the torque never goes off, and each motor keeps the goal it holds (here
     still on its way to it) rather than taking its present position."""
+    from stack.devices.dynamixel import WARM_GOAL_MAX_TICKS
+
     b = open_bus(fresh)
     assert not b.warm_start                           # a fresh emulator: torque off, a cold start
     start = b.read().ticks
-    goal = [t + 20000 for t in start]
+    goal = [t + 400 for t in start]                   # 18 mm: on its way there
     b.write_ticks(goal)
     b.close("hold")
     b2 = open_bus(fresh)
     try:
-        assert b2.warm_start and b2.torque
+        assert b2.warm_start and b2.torque and b2.goals_reset == []
         assert list(b2.goal_ticks) == goal and _goals_on_the_bus(fresh) == goal
-        assert any(abs(reg(fresh, i, "Present_Position") - g) > 100 for i, g in zip(IDS, goal))   # moving on
+        b2.write_ticks([g + 20000 for g in goal])     # far away (a blocked winch would sit there)
+        b2.close("hold")
+        b2 = open_bus(fresh)
+        assert b2.warm_start and b2.goals_reset == list(IDS)
+        assert all(abs(g - reg(fresh, i, "Present_Position")) < WARM_GOAL_MAX_TICKS
+                   for i, g in zip(IDS, b2.goal_ticks))      # held where they are, not pulled on
     finally:
         b2.close("torque_off")
     b3 = open_bus(fresh)                              # after a torque-off exit: a cold start again
