@@ -284,14 +284,10 @@ def run(ctx) -> None:
         return
     stats = _CycleStats()
     try:
-        if bus.warm_start:
-            # the service restarted with the motors powered and holding: keep their goals (the present
-            # positions sit a servo error short of them under load)
-            reading = _read_any(bus)
-            held = list(bus.goal_ticks)     # Goal Position ticks written every cycle
-        else:
-            reading = bus.hold()
-            held = list(reading.ticks)
+        # the goals the bus was opened with: those the motors kept if the service restarted with them
+        # holding (the present positions sit a servo error short of them under load), else the positions
+        reading = _read_any(bus)
+        held = list(bus.goal_ticks)         # Goal Position ticks written every cycle
         held_stamp: int | None = None       # stamp of the goal behind ``held`` (None: a hold)
         ref_stamp: int | None = None        # stamp of the last goal considered, applied or refused (step limit)
         cause = "start"                     # why the service holds: start, estop, fault, '' (following)
@@ -312,7 +308,8 @@ def run(ctx) -> None:
                  "%s; %s", port, w.ids, cfg["rate_hz"], " and at each new goal" if event_driven else "",
                  1e3 * max_goal_step_m(v_max, goal_period), bus.fast_sync_read_note,
                  "warm start: the motors kept their torque and goals" if bus.warm_start else
-                 "cold start: torque on at the present positions")
+                 f"warm start of motor(s) {bus.warm_motors}, the others torque on at their positions"
+                 if bus.warm_motors else "cold start: torque on at the present positions")
         ctx.counters["fast_sync_read"] = int(bus.fast_sync_read)
         if bus.goals_reset:
             ctx.counters["warm_goals_reset"] = len(bus.goals_reset)

@@ -262,11 +262,10 @@ class WinchBus:
     Opening the bus (in the constructor): open the port at ``baud``; ping every ID and check its
     Model Number; torque off; Operating Mode 4 (extended position); Return Delay Time 0; Velocity I/P
     Gains and Position P Gain; Bus Watchdog (cleared, then set if ``bus_watchdog_s``); Goal Position
-    = Present Position; torque on. The motors therefore hold where they are. A warm start
-    (`warm_start`: every motor found with its torque on, in extended position mode, Return Delay Time
-    0, as a service that restarted leaves them) skips the torque off and the EEPROM writes and keeps
-    each motor's Goal Position (within `WARM_GOAL_MAX_TICKS` of its position): the robot stays held,
-    exactly where it was. Leave the motors' Startup Configuration at 0 (torque off at power-up): a
+    = Present Position; torque on. The motors therefore hold where they are. A motor found with its
+    torque on, in extended position mode, Return Delay Time 0 (`warm_motors`: as a service that
+    restarted leaves them) skips the torque off and the EEPROM writes and keeps its Goal Position
+    (within `WARM_GOAL_MAX_TICKS` of its position): the robot stays held, exactly where it was. Leave the motors' Startup Configuration at 0 (torque off at power-up): a
     motor powered up with its torque on would pass for warm with its multi-turn count lost.
 
     Reads: one GroupSyncRead of Present Current, Velocity and Position, answered by a status packet per
@@ -357,9 +356,11 @@ class WinchBus:
         self.last_write_ns: int | None = None     # wall ns the last Goal Position write left
         self.fast_sync_read = False
         """Whether `read` uses Fast Sync Read (decided at the initialisation, see the class docstring)."""
+        self.warm_motors: list[int] = []
+        """The motors found powered and holding (torque on, extended position mode, return delay 0):
+        their torque stayed on and their Goal Position is kept (see `_initialise`)."""
         self.warm_start = False
-        """Whether the motors were found powered and holding (torque on, extended position mode, return
-        delay 0): then their torque stayed on and their Goal Position is kept (see `_initialise`)."""
+        """Whether every motor was (`warm_motors`)."""
         self.goals_reset: list[int] = []
         """Warm start: the motors whose Goal Position was more than `WARM_GOAL_MAX_TICKS` from their
         position (a blocked winch, a motor moved by hand): set to their position instead."""
@@ -505,15 +506,19 @@ class WinchBus:
                 raise MotorFault({i: bits})
         # a restart of the service with the motors powered and holding the robot (torque on, already set
         # up): their EEPROM needs no write, so their torque stays on and they keep their goals; turning it
-        # off to write the EEPROM would let the robot down on the brakes (or let it fall without them)
-        self.warm_start = bool(torque_on) and all(
-            self._read(i, "Torque_Enable") == 1
-            and self._read(i, "Operating_Mode") == int(OperatingMode.EXTENDED_POSITION)
-            and self._read(i, "Return_Delay_Time") == 0 for i in self.ids)
-        if not self.warm_start:
-            self._write_all("Torque_Enable", 0)
-            self._write_all("Operating_Mode", int(OperatingMode.EXTENDED_POSITION))
-            self._write_all("Return_Delay_Time", 0)
+        # off to write the EEPROM would let the robot down on the brakes (or let it fall without them).
+        # Decided motor by motor: one that lost its torque (rebooted, power-cycled alone) does not take
+        # the others' torque with it
+        self.warm_motors = [i for i in self.ids if bool(torque_on)
+                            and self._read(i, "Torque_Enable") == 1
+                            and self._read(i, "Operating_Mode") == int(OperatingMode.EXTENDED_POSITION)
+                            and self._read(i, "Return_Delay_Time") == 0]
+        self.warm_start = len(self.warm_motors) == len(self.ids)
+        cold = [i for i in self.ids if i not in self.warm_motors]
+        for i in cold:
+            self._write(i, "Torque_Enable", 0)
+            self._write(i, "Operating_Mode", int(OperatingMode.EXTENDED_POSITION))
+            self._write(i, "Return_Delay_Time", 0)
         for name, value in (("Velocity_I_Gain", vi), ("Velocity_P_Gain", vp), ("Position_P_Gain", pp)):
             if value is not None:
                 self._write_all(name, int(value))
@@ -523,7 +528,7 @@ class WinchBus:
             self._probe_fast_sync_read(reading, required=fast is True)
         self.goals_reset: list[int] = []
         for i, t in zip(self.ids, reading.ticks):
-            if self.warm_start:
+            if i in self.warm_motors:
                 goal = self._read(i, "Goal_Position")   # what the motor holds: written again as it is,
                 if abs(goal - t) <= WARM_GOAL_MAX_TICKS:  # unless it is far from where the motor is
                     t = goal
@@ -532,9 +537,10 @@ class WinchBus:
             self._goal_ticks[i] = t
             self._writer.addParam(i, list(_F_GOAL.encode(t)))
             self._write(i, "Goal_Position", t)
-        if torque_on and not self.warm_start:
-            self.set_torque(True)
-        self.torque = self.torque or self.warm_start
+        if torque_on:
+            for i in cold:
+                self._write(i, "Torque_Enable", 1)
+            self.torque = True
         if watchdog_s is not None:
             self._write_all("Bus_Watchdog", self._watchdog_units())
 

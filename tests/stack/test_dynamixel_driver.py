@@ -393,3 +393,23 @@ def test_a_restart_with_the_motors_holding_keeps_their_torque_and_goals(fresh):
         assert list(b3.goal_ticks) == present
     finally:
         b3.close("torque_off")
+
+
+def test_a_motor_that_lost_its_torque_does_not_take_the_others_with_it(fresh):
+    """Motor 2 restarted alone (torque off) while 1 and 3 hold the robot: only motor 2 is set up again
+    (torque off, EEPROM, torque on at its position); 1 and 3 keep their torque and their goals."""
+    b = open_bus(fresh)
+    goal = [t + 400 for t in b.read().ticks]
+    b.write_ticks(goal)
+    b.set_motor_torque(2, False)                      # stops where it is, on its way
+    b.close("hold")
+    b2 = open_bus(fresh)
+    try:
+        assert b2.warm_motors == [1, 3] and not b2.warm_start
+        kept = list(b2.goal_ticks)
+        assert kept[0] == goal[0] and kept[2] == goal[2]
+        assert kept[1] == reg(fresh, 2, "Present_Position") != goal[1]
+        assert [reg(fresh, i, "Torque_Enable") for i in IDS] == [1, 1, 1]
+        assert _goals_on_the_bus(fresh) == kept
+    finally:
+        b2.close("torque_off")
