@@ -100,7 +100,7 @@ JUMP_FACTOR = 5.0
 """A goal step beyond ``JUMP_FACTOR`` times the step limit is refused; between 1 and this it is clamped."""
 
 REFUSED_ESTOP_S = 0.25
-"""Goals refused as jumps, one after another, for this long (their stamps' span, s) raise the e-stop:
+"""Goals refused as jumps, one after another, for this long (receiver time, s) raise the e-stop:
 the robot is held while its controller believes it moves (a bad zero, the wrong robot's goals, a lag
 the winches cannot make up), and the operator must know."""
 
@@ -286,7 +286,6 @@ def run(ctx) -> None:
     try:
         # the goals the bus was opened with: those the motors kept if the service restarted with them
         # holding (the present positions sit a servo error short of them under load), else the positions
-        reading = _read_any(bus)
         held = list(bus.goal_ticks)         # Goal Position ticks written every cycle
         held_stamp: int | None = None       # stamp of the goal behind ``held`` (None: a hold)
         ref_stamp: int | None = None        # stamp of the last goal considered, applied or refused (step limit)

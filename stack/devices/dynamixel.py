@@ -526,7 +526,6 @@ class WinchBus:
         reading = self.read()
         if fast is not False:
             self._probe_fast_sync_read(reading, required=fast is True)
-        self.goals_reset: list[int] = []
         for i, t in zip(self.ids, reading.ticks):
             if i in self.warm_motors:
                 goal = self._read(i, "Goal_Position")   # what the motor holds: written again as it is,
